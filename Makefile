@@ -1,0 +1,40 @@
+# Two commands do all the set-up on a fresh machine: `make reproduce` and `make test`.
+# Each creates .venv and installs the project into it when missing (a stamp file makes the
+# second run quick).
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+BENCH_STAMP := $(VENV)/.bench-stamp
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[dev,bench]'
+	touch $(BENCH_STAMP)
+
+.PHONY: install test test-slow reproduce reproduce-paper bench lint
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+# Long statistical checks (full Geweke / SBC runs, coverage studies at full size).
+test-slow: $(STAMP)
+	$(PY) -m pytest -m slow
+
+reproduce: $(STAMP)
+	$(PY) -m experiments.reproduce
+
+reproduce-paper: $(STAMP)
+	$(PY) -m experiments.reproduce --paper-scale
+
+bench: $(BENCH_STAMP)
+	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
