@@ -33,7 +33,6 @@ EXPERIMENTS = (
     "fig_trajectories",
     "fig_observation",
     "fig_model",
-    "fig_segmentation",
     "pipeline",
 )
 

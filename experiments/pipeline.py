@@ -1,0 +1,478 @@
+"""End to end (paper Fig. 1 and Problem 1): learn the driver POMDP, plan on it, check on the truth.
+
+    python -m experiments.pipeline [--scale tiny|default|paper] [--seed 0] [--labels FILE]
+
+Stages (`STAGES`, also drawn as the `framework` figure):
+1. demonstrations from the testbed (`models.driving.demonstrations`), standardised;
+2. BP-HMM states by Gibbs sampling under numpyro MCMC (`inference.gibbs.fit_bphmm`, two chains);
+3. labelling: every learned state gets a behaviour. The paper has a human supervisor do it;
+   here the default matches learned states to the true behaviours (Hungarian on frame overlap)
+   and writes the mapping to `figures/pipeline_labels.json`, which a user can edit and pass
+   back with `--labels`;
+4. observation function: the ML rule's Monte Carlo confusion matrix with simultaneous
+   intervals (`inference.observation.observation_matrix`); lane and front vehicle are observed
+   exactly (paper Sec. IV-B), so O = learned behaviours x lanes x front;
+5. transitions: the logged interaction (`models.driving.interaction_log`) decoded with the
+   learned model (each epoch's behaviour = the learned state maximising the epoch's summed
+   frame log-likelihood), counted on S = learned behaviours x lanes x front per action;
+6. PAC report (`inference.pac`): the epsilon the counts certify at confidence delta (the
+   paper's Theorem 2 inverted, and the simulation-lemma form), and the samples still missing;
+7. planning on the learned model (point-based solver, observe-first convention);
+8. evaluation on the true model (testbed T and R; observations = the learned decoder applied to
+   true frames, measured by sampling them): V^f_M of the planned policy, V^g_M of the optimum
+   (point-based bounds), the loss; and the data-dependent certificate of `inference.robust`:
+   the planned policy evaluated over the transition confidence set (all rows at once at
+   confidence delta) and the observation intervals, giving [V_lower, V_upper] for V^f_M, and
+   `optimistic_value_bound - V_lower` as a certified bound on the loss.
+
+Outputs: `segmentation`, `mcmc_diagnostics` and `pipeline` (PNG + JSON each).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments.common import (
+    FIGURES,
+    check_scale,
+    parse_args,
+    save_outputs,
+    use_agg_backend,
+    write_json,
+)
+
+OUTPUTS = ("segmentation", "mcmc_diagnostics", "pipeline")
+
+STAGES = (
+    {"title": "Demonstrations (markers, lane, front vehicle, robot action)",
+     "function": "models.driving.demonstrations", "output": "y[N,T,9], mask[N,T]"},
+    {"title": "State discovery: BP-HMM, Gibbs under numpyro MCMC",
+     "function": "inference.gibbs.fit_bphmm", "output": "number of states, theta_z, segmentation"},
+    {"title": "Labelling learned states (Hungarian / editable mapping file)",
+     "function": "experiments.pipeline.label_states", "output": "state -> behaviour"},
+    {"title": "Observation function: ML rule + Monte Carlo",
+     "function": "inference.observation.observation_matrix", "output": "E(o|s) with intervals"},
+    {"title": "Transitions on S_D x S_R x S_E with actions",
+     "function": "inference.pac.count_transitions", "output": "T_hat(s'|s,a), visits"},
+    {"title": "Problem 1: PAC report",
+     "function": "inference.pac.certified_epsilon", "output": "certified eps at delta, samples missing"},
+    {"title": "Finite-horizon planning on the learned model",
+     "function": "inference.planning.optimal_policy", "output": "policy f (policy graph)"},
+    {"title": "Evaluation on the true model + robust certificate",
+     "function": "inference.robust.robust_policy_value", "output": "V^f_M, V^g_M, loss, bounds"},
+)
+
+SCALE_SETTINGS = {
+    # num_frames per sequence, sweeps, chains, MC draws per state, logged epochs, horizon
+    "tiny": dict(num_sequences=2, num_frames=1800, num_features=8, num_warmup=15,
+                 num_samples=15, num_chains=2, mc_samples=20_000, truth_samples=20_000,
+                 num_epochs=3000, horizon=3, num_beliefs=32),
+    "default": dict(num_sequences=4, num_frames=14000, num_features=20, num_warmup=150,
+                    num_samples=100, num_chains=2, mc_samples=10**6, truth_samples=200_000,
+                    num_epochs=40_000, horizon=8, num_beliefs=128),
+    "paper": dict(num_sequences=4, num_frames=14000, num_features=30, num_warmup=1000,
+                  num_samples=1000, num_chains=4, mc_samples=10**6, truth_samples=10**6,
+                  num_epochs=200_000, horizon=20, num_beliefs=256),
+}
+DELTA = 0.95  # confidence level (the paper's convention)
+
+
+def _stage(name: str, t0: list) -> None:
+    now = time.perf_counter()
+    print(f"  pipeline: {name} (+{now - t0[0]:.1f} s)", flush=True)
+    t0[0] = now
+
+
+def label_states(segmentation, truth, mask, num_learned, num_true):
+    """Learned state -> behaviour by the Hungarian method on frame overlap.
+
+    Learned states left unmatched (when there are more learned states than behaviours) take the
+    behaviour they overlap most. Returns int[num_learned].
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    overlap = np.zeros((num_learned, num_true))
+    np.add.at(overlap, (segmentation[mask], truth[mask]), 1)
+    rows, cols = linear_sum_assignment(-overlap)
+    labels = overlap.argmax(axis=1)
+    labels[rows] = cols
+    return labels
+
+
+def hamming_after_matching(segmentation, truth, mask) -> float:
+    """Normalised Hamming distance after optimal one-to-one matching (unmatched = errors)."""
+    from scipy.optimize import linear_sum_assignment
+
+    seg, tru = segmentation[mask], truth[mask]
+    overlap = np.zeros((seg.max() + 1, tru.max() + 1))
+    np.add.at(overlap, (seg, tru), 1)
+    rows, cols = linear_sum_assignment(-overlap)
+    return float(1.0 - overlap[rows, cols].sum() / seg.size)
+
+
+def load_labels(path: Path, num_learned: int, behaviours) -> np.ndarray:
+    """Read a {learned state: behaviour name} mapping written by a previous run (or by hand)."""
+    mapping = json.loads(Path(path).read_text())["labels"]
+    labels = np.full(num_learned, -1)
+    for key, name in mapping.items():
+        state = int(key)
+        if not 0 <= state < num_learned:
+            raise ValueError(f"{path}: learned state {state} is not in 0..{num_learned - 1}")
+        if name not in behaviours:
+            raise ValueError(f"{path}: state {state} labelled {name!r}, not one of {behaviours}")
+        labels[state] = behaviours.index(name)
+    if np.any(labels < 0):
+        raise ValueError(f"{path}: no label for learned state(s) {np.flatnonzero(labels < 0)}")
+    return labels
+
+
+def decode_epochs(frames, mask, params, standardiser):
+    """Behaviour of each epoch: the learned state maximising the summed frame log-likelihood."""
+    import jax.numpy as jnp
+
+    from models.emissions import gaussian_log_likelihood
+
+    y = standardiser.transform(frames)
+    ll = gaussian_log_likelihood(params, jnp.asarray(y), jnp.asarray(mask))  # [E, F, K]
+    return np.asarray(jnp.argmax(ll.sum(axis=1), axis=-1)).astype(np.int32)
+
+
+def measured_confusion(key, params, standardiser, num_behaviours, num_samples, config):
+    """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo)."""
+    import jax
+
+    from inference.observation import ml_decode
+    from models.driving import sample_frames
+
+    K = params.mean.shape[0]
+    C = np.zeros((num_behaviours, K))
+    for b, kb in enumerate(jax.random.split(key, num_behaviours)):
+        y = standardiser.transform(sample_frames(kb, b, num_samples, config))
+        decoded = np.asarray(ml_decode(y, params.mean, params.cov))
+        C[b] = np.bincount(decoded, minlength=K) / num_samples
+    return C
+
+
+def relabel_to_learned(T, R, b0, labels, num_lanes, num_env=2):
+    """Map a true-space model onto the learned product space (needs a one-to-one labelling)."""
+    K = len(labels)
+    d, lane, env = np.unravel_index(np.arange(K * num_lanes * num_env), (K, num_lanes, num_env))
+    true_index = (labels[d] * num_lanes + lane) * num_env + env
+    return T[:, true_index][:, :, true_index], R[true_index], b0[true_index], true_index
+
+
+def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
+                 out_dir: Path = FIGURES) -> dict:
+    """Run every stage; return (report, fit, demos, extras) for plotting."""
+    import jax
+
+    from inference import pac, planning, robust
+    from inference.gibbs import fit_bphmm
+    from inference.observation import observation_matrix
+    from models import driving
+    from models.bphmm import BPHMMConfig
+    from models.emissions import GaussianParams
+    from models.pomdp import POMDP, product_observation
+    from models.recordings import standardise
+
+    s = SCALE_SETTINGS[check_scale(scale)]
+    config = driving.TestbedConfig()
+    keys = dict(zip(("demo", "fit", "obs", "truth", "log", "plan", "plan_true"),
+                    jax.random.split(jax.random.PRNGKey(seed), 7)))
+    t0 = [time.perf_counter()]
+
+    demos = driving.demonstrations(keys["demo"], config, s["num_sequences"], s["num_frames"])
+    y, standardiser = standardise(demos.y, demos.mask)
+    y = np.where(demos.mask[..., None], y, 0.0)
+    _stage("demonstrations generated", t0)
+
+    bp_config = BPHMMConfig(num_features=s["num_features"], emission="gaussian")
+    fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
+                    num_chains=s["num_chains"], progress_bar=True)
+    segmentation = np.asarray(fit.segmentation)
+    K = int(fit.num_states)
+    hamming = hamming_after_matching(segmentation, demos.behaviour, demos.mask)
+    _stage(f"BP-HMM: {K} states, Hamming {hamming:.4f}", t0)
+
+    nb = len(driving.BEHAVIOURS)
+    if labels_path is not None:
+        labels = load_labels(labels_path, K, driving.BEHAVIOURS)
+        label_source = str(labels_path)
+    else:
+        labels = label_states(segmentation, demos.behaviour, demos.mask, K, nb)
+        label_source = "hungarian"
+        write_json(Path(out_dir) / "pipeline_labels.json", {
+            "comment": "learned state -> behaviour; edit and rerun with --labels this_file",
+            "labels": {str(k): driving.BEHAVIOURS[int(b)] for k, b in enumerate(labels)}})
+    one_to_one = K == nb and len(set(labels.tolist())) == nb
+
+    params = fit.emission_params()
+    params = GaussianParams(np.asarray(params.mean), np.asarray(params.cov))
+    obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
+                             simultaneous="matrix")
+    E_D = np.asarray(obs.probs, np.float64)
+    E_D_lo = np.asarray(obs.simultaneous_lower, np.float64)
+    E_D_hi = np.asarray(obs.simultaneous_upper, np.float64)
+    C = measured_confusion(keys["truth"], params, standardiser, nb, s["truth_samples"], config)
+    _stage("observation function", t0)
+
+    log = driving.interaction_log(keys["log"], config, s["num_epochs"])
+    decoded = decode_epochs(log.frames, log.mask, params, standardiser)
+    nl, ne, na = config.num_lanes, 2, len(driving.ACTIONS)
+    S = K * nl * ne
+    states = pac.product_index(decoded, log.lane, log.front, nl, ne)
+    counts = np.asarray(pac.count_transitions(states, log.actions, S, na))
+    estimate = pac.estimate_transitions(counts)
+    decode_accuracy = float(np.mean(labels[decoded] == log.behaviour))
+    _stage("transitions counted", t0)
+
+    truth = driving.decision_model(config)
+    H, Rmax = s["horizon"], float(np.max(np.abs(truth.R)))
+    certified = pac.certified_epsilon(counts, H, Rmax, DELTA)
+    problem1 = pac.plan_samples(counts, H, Rmax, DELTA, epsilon=1.0)
+    # Confidence set holding for all rows at once (Hoeffding + union over every entry).
+    half = pac.confidence_halfwidth(estimate.visits, DELTA, "hoeffding_model",
+                                    num_next_states=S, num_pairs=na * S)
+    T_hat = np.where(estimate.unvisited[..., None], 1.0 / S, estimate.T_hat)
+    T_lo = np.where(estimate.unvisited[..., None], 0.0, np.clip(T_hat - half[..., None], 0, 1))
+    T_hi = np.where(estimate.unvisited[..., None], 1.0, np.clip(T_hat + half[..., None], 0, 1))
+    _stage("PAC report", t0)
+
+    # Learned model: rewards and start distribution through the labels (designer knowledge).
+    d_l, lane_l, env_l = pac.split_index(np.arange(S), nl, ne)
+    true_of_learned = pac.product_index(labels[d_l], lane_l, env_l, nl, ne)
+    R_l = truth.R[true_of_learned]
+    b0_l = truth.b0[true_of_learned]
+    b0_l = b0_l / b0_l.sum()
+    E_full = product_observation(E_D, nl, ne)
+    learned = POMDP(T=T_hat, E=E_full, R=R_l, b0=b0_l)
+    plan = planning.optimal_policy(learned, H, "point_based", key=keys["plan"],
+                                   num_beliefs=s["num_beliefs"])
+    graph = robust.PolicyGraph(np.asarray(plan.policy.root), tuple(plan.policy.actions),
+                               tuple(plan.policy.children[:-1]))
+    _stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}) on the learned model", t0)
+
+    # True model: testbed T, R, b0; observations = learned decoder on true frames.
+    true_eval = POMDP(T=truth.T, E=product_observation(C, nl, ne), R=truth.R, b0=truth.b0)
+    v_f = robust.policy_graph_value(graph, true_eval.T, true_eval.E, truth.R, truth.b0)
+    plan_true = planning.optimal_policy(true_eval, H, "point_based", key=keys["plan_true"],
+                                        num_beliefs=s["num_beliefs"])
+    v_g_lower, v_g_upper = float(plan_true.value), float(plan_true.upper)
+    E_lo, E_hi = product_observation(E_D_lo, nl, ne), product_observation(E_D_hi, nl, ne)
+    v_lower = robust.robust_policy_value(graph, T_lo, T_hi, E_lo, E_hi, R_l, b0_l)
+    v_upper = robust.robust_policy_value(graph, T_lo, T_hi, E_lo, E_hi, R_l, b0_l, maximise=True)
+    v_star_upper = robust.optimistic_value_bound(T_lo, T_hi, R_l, b0_l, H)
+    _stage("evaluated on the true model", t0)
+
+    report = {
+        "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
+        "true_num_states": nb, "learned_num_states": K, "hamming": hamming,
+        "num_states_posterior": {str(k): float(v) for k, v in fit.num_states_posterior.items()},
+        "labels": [driving.BEHAVIOURS[int(b)] for b in labels], "label_source": label_source,
+        "one_to_one_labels": bool(one_to_one),
+        "epoch_decode_accuracy": decode_accuracy,
+        "num_epochs": s["num_epochs"], "unvisited_pairs": int(estimate.unvisited.sum()),
+        "num_pairs": int(estimate.unvisited.size),
+        "min_visits": int(estimate.visits.min()), "median_visits": float(np.median(estimate.visits)),
+        "observation": {
+            "mc_samples_per_state": s["mc_samples"], "E_learned": E_D, "E_measured_on_truth": C,
+        },
+        "certified_epsilon_paper_theorem2": certified.epsilon["paper"],
+        "certified_epsilon": dict(certified.epsilon),
+        "samples_missing_for_epsilon_1": dict(problem1.total_missing),
+        "V_f_learned_model": float(plan.value), "V_learned_model_upper": float(plan.upper),
+        "V_f_true": v_f, "V_g_true_lower": v_g_lower, "V_g_true_upper": v_g_upper,
+        "loss_lower": max(0.0, v_g_lower - v_f), "loss_upper": max(0.0, v_g_upper - v_f),
+        "robust_V_f_lower": v_lower, "robust_V_f_upper": v_upper,
+        "optimistic_V_star_upper": v_star_upper,
+        "certified_loss_bound": v_star_upper - v_lower,
+    }
+    report["V_f_true_inside_robust_bounds"] = bool(v_lower - 1e-9 <= v_f <= v_upper + 1e-9)
+    report["loss_within_certified_bound"] = bool(report["loss_upper"] <= report["certified_loss_bound"])
+    if one_to_one:
+        T_true_l, _, _, _ = relabel_to_learned(truth.T, truth.R, truth.b0, labels, nl, ne)
+        visited = ~estimate.unvisited
+        err = np.abs(estimate.T_hat - T_true_l)[visited]
+        inside = (T_true_l >= T_lo - 1e-12) & (T_true_l <= T_hi + 1e-12)
+        per_entry = pac.confidence_halfwidth(estimate.visits, DELTA, "hoeffding")
+        report["max_abs_T_error"] = float(err.max())
+        report["T_coverage_joint"] = bool(inside.all())
+        report["T_coverage_per_entry_hoeffding"] = float(
+            np.mean((np.abs(estimate.T_hat - T_true_l) <= per_entry[..., None])[visited]))
+        C_l = C[labels]  # rows in learned order
+        report["observation"]["max_abs_E_difference"] = float(np.max(np.abs(E_D - C_l)))
+        report["observation"]["E_measured_inside_intervals"] = bool(
+            np.all((C_l >= E_D_lo - 1e-12) & (C_l <= E_D_hi + 1e-12)))
+    extras = {"demos": demos, "segmentation": segmentation, "fit": fit, "labels": labels,
+              "counts": counts, "visits": estimate.visits}
+    return report, extras
+
+
+def plot_segmentation(demos, segmentation, labels, behaviours):
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    colours = plt.get_cmap("tab10").colors[: len(behaviours)]
+    cmap = ListedColormap(colours)
+    N = demos.y.shape[0]
+    fig, axes = plt.subplots(N, 1, figsize=(10, 1.0 * N + 0.8), squeeze=False)
+    for i, ax in enumerate(axes[:, 0]):
+        learned_as_behaviour = np.where(demos.mask[i], labels[segmentation[i]], -1)
+        rows = np.stack([demos.behaviour[i], learned_as_behaviour]).astype(float)
+        rows[rows < 0] = np.nan
+        ax.imshow(rows, aspect="auto", interpolation="nearest", cmap=cmap, vmin=-0.5,
+                  vmax=len(behaviours) - 0.5)
+        ax.set_yticks([0, 1], ["truth", "learned"])
+        ax.set_ylabel(f"seq {i}", rotation=0, ha="right", va="center")
+        if i < N - 1:
+            ax.set_xticks([])
+    axes[-1, 0].set_xlabel("frame (120 Hz)")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c) for c in colours]
+    fig.legend(handles, behaviours, ncol=len(behaviours), loc="upper center", fontsize=8)
+    fig.subplots_adjust(top=0.85)
+    return fig
+
+
+def mcmc_diagnostics(idata):
+    import arviz as az
+    import matplotlib.pyplot as plt
+
+    names = [v for v in ("num_active_states", "log_joint", "lp") if v in idata.sample_stats]
+    summary = az.summary(idata, group="sample_stats", var_names=names, kind="diagnostics")
+    fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.6 * len(names)), squeeze=False)
+    az.plot_trace(idata, group="sample_stats", var_names=names, axes=axes, compact=True)
+    fig2, axes2 = plt.subplots(1, len(names), figsize=(5 * len(names), 3), squeeze=False)
+    az.plot_rank(idata, group="sample_stats", var_names=names, ax=axes2[0])
+    # One PNG: trace rows on top, rank plots below.
+    combined = _stack_figures([fig, fig2])
+    stats = {name: {col: float(summary.loc[name, col]) for col in summary.columns}
+             for name in names}
+    return combined, stats
+
+
+def _stack_figures(figs):
+    import matplotlib.pyplot as plt
+
+    images = []
+    for f in figs:
+        f.canvas.draw()
+        images.append(np.asarray(f.canvas.buffer_rgba()))
+        plt.close(f)
+    width = max(im.shape[1] for im in images)
+    padded = [np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)), constant_values=255)
+              for im in images]
+    stacked = np.concatenate(padded, axis=0)
+    fig = plt.figure(figsize=(stacked.shape[1] / 100, stacked.shape[0] / 100))
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.imshow(stacked)
+    ax.set_axis_off()
+    return fig
+
+
+def plot_report(report):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    ax = axes[0]
+    names = ["V^f on true M", "robust [lower, upper]", "V^g on true M [bounds]"]
+    ax.errorbar([0], [report["V_f_true"]], fmt="o", color="C0")
+    ax.vlines(1, report["robust_V_f_lower"], report["robust_V_f_upper"], color="C1", lw=6)
+    ax.vlines(2, report["V_g_true_lower"], report["V_g_true_upper"], color="C2", lw=6)
+    ax.plot([2], [report["V_g_true_lower"]], "o", color="C2")
+    ax.set_xticks(range(3), names, fontsize=8)
+    ax.set_ylabel(f"{report['horizon']}-step expected reward")
+    ax.set_title("Planned policy on the true model")
+    ax = axes[1]
+    eps = [report["loss_upper"], report["certified_loss_bound"],
+           report["certified_epsilon"].get("l1_model", np.nan),
+           report["certified_epsilon"].get("hoeffding_model", np.nan),
+           report["certified_epsilon_paper_theorem2"]]
+    labels = ["measured loss\n(upper)", "robust\ncertificate", "simulation\nlemma (L1)",
+              "Theorem 2\n(Hoeffding,\njoint)", "Theorem 2\n(paper bound,\nper entry)"]
+    ax.bar(range(len(eps)), np.maximum(np.asarray(eps, float), 1e-6),
+           color=["C0", "C1", "C3", "C4", "C5"])
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(eps)), labels, fontsize=7)
+    ax.set_title(f"Loss and certified bounds at delta = {report['delta']}")
+    ax = axes[2]
+    E_l = np.asarray(report["observation"]["E_learned"])
+    im = ax.imshow(E_l, vmin=0, vmax=1, cmap="viridis")
+    ax.set_title("E learned (rows: learned states)")
+    ax.set_xlabel("decoded observation")
+    fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.suptitle(f"Pipeline: {report['learned_num_states']} states learned "
+                 f"(truth {report['true_num_states']}), Hamming {report['hamming']:.3f}")
+    fig.tight_layout()
+    return fig
+
+
+def print_table(report) -> None:
+    rows = [
+        ("states learned / true", f"{report['learned_num_states']} / {report['true_num_states']}"),
+        ("Hamming distance", f"{report['hamming']:.4f}"),
+        ("epoch decoding accuracy", f"{report['epoch_decode_accuracy']:.4f}"),
+        ("max |T_hat - T| (visited)", f"{report.get('max_abs_T_error', float('nan')):.4f}"),
+        ("T inside joint confidence set", str(report.get("T_coverage_joint"))),
+        ("max |E_learned - E_truth|",
+         f"{report['observation'].get('max_abs_E_difference', float('nan')):.2e}"),
+        ("V^f on true model", f"{report['V_f_true']:.4f}"),
+        ("V^g on true model (bounds)", f"[{report['V_g_true_lower']:.4f}, "
+                                       f"{report['V_g_true_upper']:.4f}]"),
+        ("loss (upper)", f"{report['loss_upper']:.4f}"),
+        ("robust [V_lower, V_upper]", f"[{report['robust_V_f_lower']:.4f}, "
+                                      f"{report['robust_V_f_upper']:.4f}]"),
+        ("certified loss bound (robust)", f"{report['certified_loss_bound']:.4f}"),
+        ("certified eps, Theorem 2 (paper)", f"{report['certified_epsilon_paper_theorem2']:.4g}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"  {name.ljust(width)}  {value}")
+
+
+def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
+        labels_path: Path | None = None) -> dict:
+    use_agg_backend()
+    from models.driving import BEHAVIOURS
+
+    report, extras = run_pipeline(scale=scale, seed=seed, labels_path=labels_path,
+                                  out_dir=out_dir)
+    demos, seg, fit = extras["demos"], extras["segmentation"], extras["fit"]
+    per_seq = [hamming_after_matching(seg[i], demos.behaviour[i], demos.mask[i])
+               for i in range(seg.shape[0])]
+    save_outputs(out_dir, "segmentation", {
+        "num_states": report["learned_num_states"], "true_num_states": report["true_num_states"],
+        "hamming": report["hamming"], "hamming_per_sequence": per_seq,
+        "num_states_posterior": report["num_states_posterior"], "labels": report["labels"],
+    }, plot_segmentation(demos, seg, extras["labels"], BEHAVIOURS))
+    fig, stats = mcmc_diagnostics(fit.idata)
+    save_outputs(out_dir, "mcmc_diagnostics", {
+        "num_chains": int(fit.idata.posterior.sizes["chain"]),
+        "num_draws": int(fit.idata.posterior.sizes["draw"]),
+        "summary": stats,
+        "rhat": {k: v.get("r_hat") for k, v in stats.items()},
+        "ess_bulk": {k: v.get("ess_bulk") for k, v in stats.items()},
+    }, fig)
+    save_outputs(out_dir, "pipeline", report, plot_report(report))
+    print_table(report)
+    return report
+
+
+def main(argv=None):
+    import argparse
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scale", choices=("tiny", "default", "paper"), default="default")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out-dir", type=Path, default=FIGURES)
+    parser.add_argument("--labels", type=Path, default=None,
+                        help="JSON mapping learned state -> behaviour (see pipeline_labels.json)")
+    args = parser.parse_args(argv)
+    run(scale=args.scale, seed=args.seed, out_dir=args.out_dir, labels_path=args.labels)
+
+
+if __name__ == "__main__":
+    main()
