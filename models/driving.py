@@ -1,0 +1,620 @@
+"""Driver-assistance testbed: a generative stand-in for the paper's OptiTrack / OpenDS data.
+
+A driver on a road of `num_lanes` lanes (lane 0 = leftmost) shows one of six behaviours; three
+3-D markers (left hand, right hand, steering wheel; metres, car frame x forward, y left, z up)
+are recorded at `frame_rate` Hz. Decisions are made every `epoch_frames` frames (an *epoch*,
+0.5 s by default) and the decision-level process over
+
+    S = S_D x S_R x S_E = behaviour x lane x front vehicle,    s = (d * num_lanes + lane) * 2 + f
+
+is exactly Markov by construction: behaviour, lane and front vehicle change only at epoch
+boundaries, and
+
+    T[a, s, s'] = P_a(d' | d, f) * 1[lane' = clip(lane + delta(d, d'))] * P(f' | f),
+
+where delta = -1 / +1 when the driver *enters* turn_left / turn_right (clipped at the road
+edges) and 0 otherwise. Robot actions (none, advice, warning) shorten distractions (phone,
+console, mirror) and damp their onset; "none" is the baseline. `decision_model` returns that truth
+(T, R, b0) as float64 numpy arrays; `interaction_log` and `demonstrations` simulate it factor by
+factor (separate draws for behaviour and front vehicle), so a chi-square test of simulated counts
+against T checks both.
+
+Frames: per behaviour a steady pose (steering angle, hand offsets from their grip on the rim),
+a slow AR(1) wobble around it (so a behaviour's frames are roughly Gaussian), i.i.d. sensor
+noise, and per-marker dropout runs (NaN in that marker's 3 coordinates; the frame's mask is False
+when any marker is missing). When the behaviour changes at an epoch boundary the pose travels
+to the new one over `travel_s` seconds (smoothstep); travel frames carry the entered behaviour's
+label. `sample_frames` draws i.i.d. frames from a behaviour's steady-state distribution (the
+stationary law of the wobble plus noise, no dropouts), so any decoder's confusion matrix can be
+measured against the truth.
+
+Randomness: every random function takes a `jax.random` key (an int seed is accepted and read as
+`jax.random.PRNGKey(seed)`); the key's data seeds a numpy `SeedSequence` whose spawned children
+are the named streams, one per draw. Same key, same data. The generators run on the host in
+numpy float64 (sequential loops and recurrences; this also avoids recompiling JAX's PRNG for
+every new shape), so they are not meant to be called under `jit`. Datasets come back as numpy
+arrays; floats are cast to JAX's default dtype (float32, or float64 under `jax_enable_x64`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import numpy as np
+import scipy.signal
+
+BEHAVIOURS = ("straight", "turn_left", "turn_right", "phone", "console", "mirror")
+ACTIONS = ("none", "advice", "warning")
+MARKERS = ("left_hand", "right_hand", "wheel")
+COORDS = tuple(f"{m}_{c}" for m in MARKERS for c in "xyz")  # the 9 columns of y
+
+STRAIGHT, TURN_LEFT, TURN_RIGHT, PHONE, CONSOLE, MIRROR = range(6)
+DISTRACTIONS = (PHONE, CONSOLE, MIRROR)
+NONE, ADVICE, WARNING = range(3)
+REWARD_CATEGORIES = ("safe", "distracted", "danger")  # rows of TestbedConfig.reward_table
+
+_NUM_POSE = 7  # pose parameters: steering angle, left-hand offset (3), right-hand offset (3)
+
+
+def _is_prob(x) -> bool:
+    return 0.0 <= float(x) <= 1.0
+
+
+@dataclass(frozen=True)
+class TestbedConfig:
+    """Parameters of the testbed (validated on construction; immutable and hashable).
+
+    Timing: `frame_rate` (Hz), `epoch_frames` (frames per decision epoch), `travel_s` (seconds a
+    pose change takes; must fit in one epoch). Road: `num_lanes`, `start_lane` (b0's lane; None =
+    middle lane). Sensor: `noise_std` (metres, i.i.d. per coordinate), `dropout_rate` (approximate
+    fraction of frames a marker is missing), `dropout_mean_length` (mean run length, frames).
+
+    Behaviour process (per epoch): `mean_dwell_s[d]` is behaviour d's mean duration under action
+    "none" (stay probability 1 - epoch_s / mean_dwell_s[d]); leaving straight goes to the other
+    five with weights `straight_exit_weights`, the turn weights multiplied by `front_turn_factor`
+    when a front vehicle is present (overtaking); turns and distractions return to straight.
+    Actions: a distraction's leave probability p becomes p + (1 - p) * action_exit_boost[a], and
+    the onset probability of each distraction from straight is multiplied by
+    1 - action_onset_damping[a] (the removed mass stays straight). Front vehicle: a 2-state chain
+    with per-epoch `front_appear` (absent -> present) and `front_leave` (present -> absent).
+
+    Reward: `reward_table[c][a]` with c = 0 safe (no distraction), 1 distracted without a front
+    vehicle, 2 distracted with a front vehicle ("danger"), a in ACTIONS. Defaults lie in [-1, 1]
+    (Rmax = 1): a warning in danger earns 1, a needless warning costs 0.5.
+
+    Kinematics (metres / radians): wheel hub `hub`, rim radius `rim_radius` (hands grip the rim
+    at 9 and 3 o'clock), wheel marker on a spoke at `wheel_marker_radius` (12 o'clock at zero
+    steering), steering angle `steer_angle` while turning (positive = left), right-hand targets
+    `phone_target` (ear), `console_target`, `mirror_target`; AR(1) wobble with time constant
+    `wobble_tau_s` and stationary standard deviations `steer_wobble_std` (rad), `hand_wobble_std`
+    (hand on the wheel), `away_wobble_std` (right hand off the wheel).
+    """
+
+    __test__ = False  # not a pytest test class despite its name
+
+    frame_rate: int = 120
+    epoch_frames: int = 60
+    num_lanes: int = 5
+    start_lane: int | None = None
+    noise_std: float = 0.003
+    dropout_rate: float = 0.005
+    dropout_mean_length: float = 12.0
+    travel_s: float = 0.1
+    mean_dwell_s: tuple = (3.0, 2.5, 2.5, 4.0, 3.0, 2.5)
+    straight_exit_weights: tuple = (1.0, 1.0, 1.0, 1.0, 1.0)
+    front_turn_factor: float = 2.0
+    action_exit_boost: tuple = (0.0, 0.3, 0.6)
+    action_onset_damping: tuple = (0.0, 0.3, 0.6)
+    front_appear: float = 0.1
+    front_leave: float = 0.15
+    reward_table: tuple = ((0.0, -0.1, -0.5), (-0.2, 0.3, 0.2), (-1.0, 0.5, 1.0))
+    hub: tuple = (0.45, 0.0, 0.70)
+    rim_radius: float = 0.19
+    wheel_marker_radius: float = 0.15
+    steer_angle: float = 0.6
+    phone_target: tuple = (0.02, -0.10, 1.02)
+    console_target: tuple = (0.45, -0.36, 0.48)
+    mirror_target: tuple = (0.60, -0.28, 1.12)
+    wobble_tau_s: float = 0.5
+    steer_wobble_std: float = 0.02
+    hand_wobble_std: float = 0.004
+    away_wobble_std: float = 0.012
+
+    def __post_init__(self):
+        def fail(name, why):
+            raise ValueError(f"TestbedConfig.{name}: {why} (got {getattr(self, name)!r})")
+
+        # Sequences become tuples, so the config stays hashable and immutable.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, (list, tuple, np.ndarray)):
+                value = tuple(tuple(v) if isinstance(v, (list, tuple, np.ndarray)) else v
+                              for v in value)
+                object.__setattr__(self, f.name, value)
+
+        for name in ("frame_rate", "epoch_frames", "num_lanes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                fail(name, "must be a positive integer")
+        if self.start_lane is not None and not 0 <= self.start_lane < self.num_lanes:
+            fail("start_lane", f"must be None or in 0..{self.num_lanes - 1}")
+        for name in ("noise_std", "dropout_rate", "steer_wobble_std", "hand_wobble_std",
+                     "away_wobble_std", "front_turn_factor"):
+            if not float(getattr(self, name)) >= 0.0:
+                fail(name, "must be >= 0")
+        for name in ("rim_radius", "wheel_marker_radius", "wobble_tau_s", "travel_s"):
+            if not float(getattr(self, name)) > 0.0:
+                fail(name, "must be > 0")
+        if not self.dropout_mean_length >= 1.0:
+            fail("dropout_mean_length", "must be >= 1 frame")
+        if not self.dropout_rate / self.dropout_mean_length < 1.0:
+            fail("dropout_rate", "dropout_rate / dropout_mean_length must be < 1")
+        if self.travel_frames >= self.epoch_frames:
+            fail("travel_s", f"travel must end inside one epoch ({self.epoch_frames} frames)")
+        for name, n in (("mean_dwell_s", len(BEHAVIOURS)), ("straight_exit_weights", 5),
+                        ("action_exit_boost", len(ACTIONS)),
+                        ("action_onset_damping", len(ACTIONS)), ("hub", 3),
+                        ("phone_target", 3), ("console_target", 3), ("mirror_target", 3)):
+            if len(getattr(self, name)) != n:
+                fail(name, f"must have {n} entries")
+        if any(not float(m) > self.epoch_s for m in self.mean_dwell_s):
+            fail("mean_dwell_s", f"every mean dwell must exceed one epoch ({self.epoch_s} s)")
+        weights = np.asarray(self.straight_exit_weights, dtype=float)
+        with_front = weights * np.r_[[self.front_turn_factor] * 2, [1.0] * 3]
+        if (weights < 0).any() or weights.sum() <= 0 or with_front.sum() <= 0:
+            fail("straight_exit_weights", "must be >= 0 with a positive sum, also after the "
+                 "front_turn_factor")
+        for name in ("action_exit_boost", "action_onset_damping", "front_appear", "front_leave"):
+            values = getattr(self, name)
+            if not all(_is_prob(v) for v in np.atleast_1d(values)):
+                fail(name, "must be probabilities in [0, 1]")
+        if self.front_appear + self.front_leave <= 0:
+            fail("front_appear", "front_appear + front_leave must be > 0")
+        try:
+            table = np.asarray(self.reward_table, dtype=float)
+        except ValueError:
+            fail("reward_table", "must be a finite 3 x 3 table (safe/distracted/danger x action)")
+        if table.shape != (len(REWARD_CATEGORIES), len(ACTIONS)) or not np.isfinite(table).all():
+            fail("reward_table", "must be a finite 3 x 3 table (safe/distracted/danger x action)")
+
+    @property
+    def epoch_s(self) -> float:
+        return self.epoch_frames / self.frame_rate
+
+    @property
+    def travel_frames(self) -> int:
+        return max(1, round(self.travel_s * self.frame_rate))
+
+    @property
+    def num_states(self) -> int:
+        return len(BEHAVIOURS) * self.num_lanes * 2
+
+    @property
+    def middle_lane(self) -> int:
+        return self.num_lanes // 2 if self.start_lane is None else self.start_lane
+
+    def replace(self, **changes) -> TestbedConfig:
+        return dataclasses.replace(self, **changes)
+
+
+DEFAULT_CONFIG = TestbedConfig()
+
+
+# --------------------------------------------------------------------------- decision level
+
+
+class DecisionModel(NamedTuple):
+    """Exact decision-level truth. T[a, s, s'] = P(s' | s, a) [A, S, S]; R[s, a] [S, A]; b0 [S]."""
+
+    T: np.ndarray
+    R: np.ndarray
+    b0: np.ndarray
+    state_names: tuple
+    action_names: tuple
+
+
+def state_index(behaviour, lane, front, config: TestbedConfig = DEFAULT_CONFIG):
+    """Product index s = (behaviour * num_lanes + lane) * 2 + front (works on arrays)."""
+    return (behaviour * config.num_lanes + lane) * 2 + front
+
+
+def split_state(s, config: TestbedConfig = DEFAULT_CONFIG):
+    """Inverse of `state_index`: s -> (behaviour, lane, front)."""
+    front = s % 2
+    rest = s // 2
+    return rest // config.num_lanes, rest % config.num_lanes, front
+
+
+def state_names(config: TestbedConfig = DEFAULT_CONFIG) -> tuple:
+    return tuple(f"{d}|lane{lane}|{'front' if f else 'clear'}"
+                 for d in BEHAVIOURS for lane in range(config.num_lanes) for f in (0, 1))
+
+
+def behaviour_transitions(config: TestbedConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """P_a(d' | d, front) as float64 [A, 2, D, D] (index [a, front, d, d'])."""
+    nb, na = len(BEHAVIOURS), len(ACTIONS)
+    stay = 1.0 - config.epoch_s / np.asarray(config.mean_dwell_s, dtype=np.float64)
+    P = np.zeros((na, 2, nb, nb))
+    for a in range(na):
+        for f in (0, 1):
+            weights = np.asarray(config.straight_exit_weights, dtype=np.float64).copy()
+            if f:
+                weights[:2] *= config.front_turn_factor  # turns come first in BEHAVIOURS[1:]
+            exits = (1.0 - stay[STRAIGHT]) * weights / weights.sum()
+            damped = exits.copy()
+            damped[2:] *= 1.0 - config.action_onset_damping[a]  # distractions are [2:]
+            P[a, f, STRAIGHT, 1:] = damped
+            P[a, f, STRAIGHT, STRAIGHT] = 1.0 - damped.sum()
+            for d in (TURN_LEFT, TURN_RIGHT):
+                P[a, f, d, d] = stay[d]
+                P[a, f, d, STRAIGHT] = 1.0 - stay[d]
+            for d in DISTRACTIONS:
+                leave = 1.0 - stay[d]
+                leave = leave + (1.0 - leave) * config.action_exit_boost[a]
+                P[a, f, d, d] = 1.0 - leave
+                P[a, f, d, STRAIGHT] = leave
+    return P
+
+
+def lane_shift(config: TestbedConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """delta(d, d') [D, D] int: -1 on entering turn_left, +1 on entering turn_right, else 0."""
+    nb = len(BEHAVIOURS)
+    delta = np.zeros((nb, nb), dtype=np.int32)
+    for d in range(nb):
+        if d != TURN_LEFT:
+            delta[d, TURN_LEFT] = -1
+        if d != TURN_RIGHT:
+            delta[d, TURN_RIGHT] = 1
+    return delta
+
+
+def front_transitions(config: TestbedConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """P(f' | f) [2, 2] float64 (index [f, f'])."""
+    p, q = config.front_appear, config.front_leave
+    return np.array([[1.0 - p, p], [q, 1.0 - q]])
+
+
+def reward_category(behaviour, front):
+    """0 safe, 1 distracted without a front vehicle, 2 distracted with one (arrays welcome)."""
+    distracted = behaviour >= PHONE
+    return distracted * (1 + front)
+
+
+def decision_model(config: TestbedConfig = DEFAULT_CONFIG) -> DecisionModel:
+    """The exact decision-level process as float64 numpy arrays.
+
+    T[a, s, s'] = P_a(d'|d,f) 1[lane' = clip(lane + delta(d,d'))] P(f'|f)  [A, S, S];
+    R[s, a] = reward_table[category(s)][a]  [S, A];
+    b0: straight, `config.middle_lane`, front vehicle at its stationary probability
+    front_appear / (front_appear + front_leave)  [S].
+    """
+    nb, nl, na, ns = len(BEHAVIOURS), config.num_lanes, len(ACTIONS), config.num_states
+    P_beh = behaviour_transitions(config)
+    delta = lane_shift(config)
+    P_front = front_transitions(config)
+    T = np.zeros((na, ns, ns))
+    for d in range(nb):
+        for lane in range(nl):
+            for f in (0, 1):
+                s = state_index(d, lane, f, config)
+                for d2 in range(nb):
+                    lane2 = min(max(lane + delta[d, d2], 0), nl - 1)
+                    for f2 in (0, 1):
+                        s2 = state_index(d2, lane2, f2, config)
+                        T[:, s, s2] += P_beh[:, f, d, d2] * P_front[f, f2]
+    d_all, _, f_all = split_state(np.arange(ns), config)
+    R = np.asarray(config.reward_table, dtype=np.float64)[reward_category(d_all, f_all)]
+    b0 = np.zeros(ns)
+    p_front = config.front_appear / (config.front_appear + config.front_leave)
+    b0[state_index(STRAIGHT, config.middle_lane, 0, config)] = 1.0 - p_front
+    b0[state_index(STRAIGHT, config.middle_lane, 1, config)] = p_front
+    return DecisionModel(T=T, R=R, b0=b0, state_names=state_names(config), action_names=ACTIONS)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _root_seed(key) -> np.random.SeedSequence:
+    """A numpy SeedSequence from a JAX key (or an int seed, read as jax.random.PRNGKey(seed))."""
+    if isinstance(key, (int, np.integer)):
+        key = jax.random.PRNGKey(int(key))
+    try:
+        words = np.asarray(jax.random.key_data(key)).ravel()
+    except Exception as err:
+        raise TypeError(f"key must be a jax.random key or an int seed, got {key!r}") from err
+    return np.random.SeedSequence([int(w) for w in words.astype(np.uint32)])
+
+
+def _streams(key, names) -> dict:
+    """Independent numpy Generators, one per named draw, derived from `key` (same key, same
+    numbers). `names` fixes the order of the spawned children."""
+    children = _root_seed(key).spawn(len(names))
+    return {name: np.random.default_rng(child) for name, child in zip(names, children)}
+
+
+def _float_dtype():
+    """JAX's default float: float32, or float64 under jax_enable_x64 (context manager too)."""
+    return jax.dtypes.canonicalize_dtype(np.float64)
+
+
+def _policy_array(policy, config: TestbedConfig, default_uniform: bool) -> np.ndarray:
+    """Validated [S, A] float64 action probabilities from None / [A] / [S, A]."""
+    ns, na = config.num_states, len(ACTIONS)
+    if policy is None:
+        row = np.full(na, 1.0 / na) if default_uniform else np.eye(na)[NONE]
+        return np.tile(row, (ns, 1))
+    p = np.asarray(policy, dtype=np.float64)
+    if p.shape == (na,):
+        p = np.tile(p, (ns, 1))
+    if p.shape != (ns, na):
+        raise ValueError(f"policy must have shape ({na},) or ({ns}, {na}), got {p.shape}")
+    if not np.isfinite(p).all() or (p < 0).any():
+        raise ValueError("policy must hold finite, non-negative probabilities")
+    bad = np.flatnonzero(np.abs(p.sum(axis=1) - 1.0) > 1e-6)
+    if bad.size:
+        raise ValueError(f"policy rows must sum to 1; row (state) {bad[0]} sums to "
+                         f"{p[bad[0]].sum():.6g}")
+    return p
+
+
+def _cdf(p: np.ndarray) -> np.ndarray:
+    """Row-wise CDF with the last entry exactly 1, so u in [0, 1) never falls off the end and a
+    zero-probability outcome is never drawn (searchsorted side='right')."""
+    c = np.cumsum(p, axis=-1)
+    return c / c[..., -1:]
+
+
+# --------------------------------------------------------------------------- simulation core
+# The generators run on the host in numpy (float64), seeded from the JAX key: they are cheap
+# sequential loops and recurrences, and this avoids recompiling JAX's PRNG for every new shape.
+
+
+def _simulate_epochs(rng: np.random.Generator, s0: int, policy: np.ndarray, num_epochs: int,
+                     config: TestbedConfig):
+    """Factor-wise simulation of one run: states [num_epochs + 1], actions [num_epochs].
+
+    Per epoch: a ~ policy[s]; d' ~ P_a(. | d, f); lane' = clip(lane + delta(d, d')); f' ~ P(. | f).
+    """
+    cdf_policy = _cdf(policy)
+    cdf_beh = _cdf(behaviour_transitions(config))
+    delta = lane_shift(config)
+    p_front = front_transitions(config)[:, 1]
+    u = rng.random((num_epochs, 3))  # action, behaviour, front
+    states = np.empty(num_epochs + 1, dtype=np.int32)
+    actions = np.empty(num_epochs, dtype=np.int32)
+    states[0] = s = int(s0)
+    top = config.num_lanes - 1
+    for k in range(num_epochs):
+        d, lane, f = split_state(s, config)
+        a = int(np.searchsorted(cdf_policy[s], u[k, 0], side="right"))
+        d2 = int(np.searchsorted(cdf_beh[a, f, d], u[k, 1], side="right"))
+        lane2 = min(max(lane + int(delta[d, d2]), 0), top)
+        f2 = int(u[k, 2] < p_front[f])
+        s = state_index(d2, lane2, f2, config)
+        actions[k], states[k + 1] = a, s
+    return states, actions
+
+
+def _pose_tables(config: TestbedConfig):
+    """Steady pose parameters P [D, 7] and wobble standard deviations W [D, 7] per behaviour.
+
+    Pose parameters: steering angle (rad, + = left), left-hand offset (3) and right-hand offset
+    (3) from their grips on the rim at 9 and 3 o'clock.
+    """
+    nb = len(BEHAVIOURS)
+    P = np.zeros((nb, _NUM_POSE))
+    W = np.zeros((nb, _NUM_POSE))
+    P[TURN_LEFT, 0] = config.steer_angle
+    P[TURN_RIGHT, 0] = -config.steer_angle
+    rim_right = np.asarray(config.hub) + config.rim_radius * np.array([0.0, -1.0, 0.0])
+    targets = {PHONE: config.phone_target, CONSOLE: config.console_target,
+               MIRROR: config.mirror_target}
+    W[:, 0] = config.steer_wobble_std
+    W[:, 1:] = config.hand_wobble_std
+    for d, target in targets.items():
+        P[d, 4:7] = np.asarray(target) - rim_right
+        W[d, 4:7] = config.away_wobble_std
+    return P, W
+
+
+def _markers(pose: np.ndarray, config: TestbedConfig) -> np.ndarray:
+    """Pose parameters [..., 7] -> marker coordinates [..., 9] (lh, rh, wheel).
+
+    The wheel turns in the plane x = hub_x; angle 0 is 12 o'clock, positive to the left (+y).
+    Hands on the wheel follow its rotation; their offsets move them off it.
+    """
+    hub = np.asarray(config.hub, dtype=np.float64)
+    theta = pose[..., 0]
+
+    def rim(angle, radius):
+        return hub + radius * np.stack([np.zeros_like(angle), np.sin(angle), np.cos(angle)], -1)
+
+    lh = rim(theta + math.pi / 2, config.rim_radius) + pose[..., 1:4]
+    rh = rim(theta - math.pi / 2, config.rim_radius) + pose[..., 4:7]
+    wheel = rim(theta, config.wheel_marker_radius)
+    return np.concatenate([lh, rh, wheel], axis=-1)
+
+
+def steady_pose(config: TestbedConfig = DEFAULT_CONFIG) -> np.ndarray:
+    """Noise- and wobble-free marker positions of each behaviour [6, 9] float64 (metres)."""
+    return _markers(_pose_tables(config)[0], config)
+
+
+def _render(rng: np.random.Generator, behaviour_epochs: np.ndarray, num_frames: int,
+            config: TestbedConfig):
+    """Frames of one run whose epoch k shows behaviour_epochs[k]: y [F, 9] float64 (NaN at
+    dropouts), missing [F, 3] bool (per marker)."""
+    P, W = _pose_tables(config)
+    t = np.arange(num_frames)
+    epoch, offset = t // config.epoch_frames, t % config.epoch_frames
+    cur = behaviour_epochs[epoch]
+    prev = behaviour_epochs[np.maximum(epoch - 1, 0)]
+    # Smoothstep travel from the previous epoch's steady pose; the identity when nothing changes.
+    u = np.minimum((offset + 1) / config.travel_frames, 1.0)
+    s = (u * u * (3.0 - 2.0 * u))[:, None]
+    mean = P[prev] + s * (P[cur] - P[prev])
+    scale = W[prev] + s * (W[cur] - W[prev])
+
+    # Unit AR(1) wobble z[t] = phi z[t-1] + sqrt(1 - phi^2) e[t], started stationary.
+    phi = math.exp(-1.0 / (config.wobble_tau_s * config.frame_rate))
+    e = rng.standard_normal((num_frames, _NUM_POSE))
+    e[1:] *= math.sqrt(1.0 - phi * phi)
+    z = scipy.signal.lfilter([1.0], [1.0, -phi], e, axis=0)
+    y = _markers(mean + scale * z, config)
+    y += config.noise_std * rng.standard_normal(y.shape)
+
+    # Dropout runs per marker: a run starting at t0 with length l covers t0 .. t0 + l - 1;
+    # starts ~ Bernoulli(rate / mean_length), lengths ~ Geometric(1 / mean_length) on 1, 2, ...
+    nm = len(MARKERS)
+    starts = rng.random((num_frames, nm)) < config.dropout_rate / config.dropout_mean_length
+    lengths = rng.geometric(1.0 / config.dropout_mean_length, (num_frames, nm))
+    ends = np.where(starts, t[:, None] + lengths, 0)
+    missing = t[:, None] < np.maximum.accumulate(ends, axis=0)
+    y[np.repeat(missing, 3, axis=1)] = np.nan
+    return y, missing
+
+
+def sample_frames(key, behaviour, num_frames: int, config: TestbedConfig = DEFAULT_CONFIG,
+                  ) -> np.ndarray:
+    """I.i.d. frames y [num_frames, 9] from `behaviour`'s steady-state frame distribution.
+
+    `behaviour` is an index into BEHAVIOURS or its name. This is the stationary law of what the
+    sensor shows while the driver is settled in that behaviour (wobble + noise, no dropouts, no
+    travel), for measuring any decoder's confusion matrix.
+    """
+    if isinstance(behaviour, str):
+        if behaviour not in BEHAVIOURS:
+            raise ValueError(f"behaviour must be one of {BEHAVIOURS}, got {behaviour!r}")
+        behaviour = BEHAVIOURS.index(behaviour)
+    behaviour = int(behaviour)
+    if not 0 <= behaviour < len(BEHAVIOURS):
+        raise ValueError(f"behaviour index must be in 0..{len(BEHAVIOURS) - 1}, got {behaviour}")
+    num_frames = int(num_frames)
+    if num_frames < 0:
+        raise ValueError(f"num_frames must be >= 0, got {num_frames}")
+    rng = _streams(key, ("wobble", "noise"))
+    P, W = _pose_tables(config)
+    z = rng["wobble"].standard_normal((num_frames, _NUM_POSE))
+    y = _markers(P[behaviour] + W[behaviour] * z, config)
+    y += config.noise_std * rng["noise"].standard_normal(y.shape)
+    return y.astype(_float_dtype())
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+class Demonstrations(NamedTuple):
+    """Demonstration set: N sequences of T frames, ground truth included (numpy arrays).
+
+    y [N, T, 9] (NaN at dropouts), mask [N, T] (False where any marker is missing),
+    behaviour / lane / front / action [N, T] int32 per frame (the frame's epoch values; travel
+    frames carry the entered behaviour), epoch_states [N, K] (product index per epoch,
+    K = ceil(T / epoch_frames)), epoch_actions [N, K] (action taken in epoch k; the transition
+    k -> k + 1 for k < K - 1), missing [N, T, 3] (per-marker dropout indicator).
+    """
+
+    y: np.ndarray
+    mask: np.ndarray
+    behaviour: np.ndarray
+    lane: np.ndarray
+    front: np.ndarray
+    action: np.ndarray
+    epoch_states: np.ndarray
+    epoch_actions: np.ndarray
+    missing: np.ndarray
+
+
+class InteractionLog(NamedTuple):
+    """Logged interaction over E decision epochs (numpy arrays).
+
+    states [E + 1] (product index; transitions states[k] -> states[k + 1] under actions[k]),
+    behaviour / lane / front [E + 1], actions [E], frames [E + 1, epoch_frames, 9] (the frames of
+    each epoch, one continuous recording cut into epochs; NaN at dropouts) and mask
+    [E + 1, epoch_frames]; frames and mask are None when `with_frames=False`.
+    """
+
+    states: np.ndarray
+    behaviour: np.ndarray
+    lane: np.ndarray
+    front: np.ndarray
+    actions: np.ndarray
+    frames: np.ndarray | None
+    mask: np.ndarray | None
+
+
+def _sample_initial(rng: np.random.Generator, config: TestbedConfig, size=None):
+    return np.searchsorted(_cdf(decision_model(config).b0), rng.random(size), side="right")
+
+
+def demonstrations(key, config: TestbedConfig = DEFAULT_CONFIG, num_sequences: int = 4,
+                   num_frames: int = 14000, *, policy=None) -> Demonstrations:
+    """Paper-like demonstrations: `num_sequences` experiments of `num_frames` frames each.
+
+    Each sequence starts from s ~ b0 and runs the decision process; actions are "none" unless
+    `policy` ([A] or [S, A] action probabilities, drawn each epoch) says otherwise.
+    """
+    num_sequences, num_frames = int(num_sequences), int(num_frames)
+    if num_sequences < 1 or num_frames < 1:
+        raise ValueError(f"num_sequences and num_frames must be >= 1, got {num_sequences}, "
+                         f"{num_frames}")
+    policy = _policy_array(policy, config, default_uniform=False)
+    num_epochs = -(-num_frames // config.epoch_frames)
+    names = ["initial"] + [f"{kind}{i}" for i in range(num_sequences)
+                           for kind in ("epochs", "frames")]
+    rng = _streams(key, names)
+    s0 = _sample_initial(rng["initial"], config, num_sequences)
+    states, actions, ys, missing = [], [], [], []
+    for i in range(num_sequences):
+        # num_epochs transitions; keep the K = num_epochs states that have frames.
+        st, act = _simulate_epochs(rng[f"epochs{i}"], s0[i], policy, num_epochs, config)
+        y, miss = _render(rng[f"frames{i}"], st[:num_epochs] // (2 * config.num_lanes),
+                          num_frames, config)
+        states.append(st[:num_epochs])
+        actions.append(act)
+        ys.append(y)
+        missing.append(miss)
+    states, actions, missing = np.stack(states), np.stack(actions), np.stack(missing)
+    behaviour, lane, front = split_state(states, config)
+    epoch = np.arange(num_frames) // config.epoch_frames
+    per_frame = lambda x: x[:, epoch].astype(np.int32)
+    return Demonstrations(
+        y=np.stack(ys).astype(_float_dtype()), mask=~missing.any(axis=-1),
+        behaviour=per_frame(behaviour), lane=per_frame(lane), front=per_frame(front),
+        action=per_frame(actions), epoch_states=states, epoch_actions=actions, missing=missing)
+
+
+def interaction_log(key, config: TestbedConfig = DEFAULT_CONFIG, num_epochs: int = 2000,
+                    policy=None, *, with_frames: bool = True, initial_state=None,
+                    ) -> InteractionLog:
+    """Logged interaction: `num_epochs` transitions under an exploration policy.
+
+    policy: None (actions uniform at random each epoch), an [A] or an [S, A] probability array.
+    initial_state: None (s ~ b0) or a product state index. with_frames=False skips the frames.
+    """
+    num_epochs = int(num_epochs)
+    if num_epochs < 0:
+        raise ValueError(f"num_epochs must be >= 0, got {num_epochs}")
+    policy = _policy_array(policy, config, default_uniform=True)
+    rng = _streams(key, ("initial", "epochs", "frames"))
+    if initial_state is None:
+        s0 = int(_sample_initial(rng["initial"], config))
+    else:
+        s0 = int(initial_state)
+        if not 0 <= s0 < config.num_states:
+            raise ValueError(f"initial_state must be in 0..{config.num_states - 1}, "
+                             f"got {initial_state}")
+    states, actions = _simulate_epochs(rng["epochs"], s0, policy, num_epochs, config)
+    behaviour, lane, front = (x.astype(np.int32) for x in split_state(states, config))
+    frames = mask = None
+    if with_frames:
+        y, missing = _render(rng["frames"], behaviour, (num_epochs + 1) * config.epoch_frames,
+                             config)
+        shape = (num_epochs + 1, config.epoch_frames)
+        frames = y.reshape(*shape, len(COORDS)).astype(_float_dtype())
+        mask = ~missing.any(axis=-1).reshape(shape)
+    return InteractionLog(states=states, behaviour=behaviour, lane=lane, front=front,
+                          actions=actions, frames=frames, mask=mask)
