@@ -1,0 +1,89 @@
+"""Benchmark: the 10^6-sample observation matrix (6 states, 9 dims) vs plain NumPy.
+
+Both estimate the same confusion matrix of the ML rule: NumPy draws with numpy.random, computes
+all K log-densities through precomputed inverse Cholesky factors and takes the argmax, in
+chunks; JAX runs `inference.observation.observation_matrix` (jit, chunked scan). Target: 10x
+faster than NumPy and under 1 s on a 2-core CPU. Prints seconds and the ratio.
+
+    python benchmarks/bench_observation.py [--num-samples 1000000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import numpy as np
+
+from inference.observation import observation_matrix
+
+
+def make_params(seed=0, num_states=6, dim=9):
+    rng = np.random.default_rng(seed)
+    means = rng.normal(size=(num_states, dim)) * 1.5
+    a = rng.normal(size=(num_states, dim, dim))
+    covs = a @ a.transpose(0, 2, 1) / dim + 0.3 * np.eye(dim)
+    return means.astype(np.float32), covs.astype(np.float32)
+
+
+def numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
+    """Plain NumPy baseline: sample, whiten against every state, argmax, bincount."""
+    num_states, dim = means.shape
+    chol = np.linalg.cholesky(covs)
+    inv_chol = np.linalg.inv(chol)  # [K, D, D]
+    stacked = inv_chol.transpose(2, 0, 1).reshape(dim, num_states * dim)  # y -> all W_k y
+    offset = np.einsum("kab,kb->ka", inv_chol, means).reshape(num_states * dim)
+    half_logdet = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+    counts = np.zeros((num_states, num_states), dtype=np.int64)
+    for i in range(num_states):
+        done = 0
+        while done < num_samples:
+            m = min(chunk_size, num_samples - done)
+            y = means[i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
+            white = (y @ stacked - offset).reshape(m, num_states, dim)
+            score = -0.5 * np.einsum("mkd,mkd->mk", white, white) - half_logdet
+            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
+            done += m
+    return counts / num_samples
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--num-samples", type=int, default=10**6)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    means, covs = make_params()
+    n = args.num_samples
+
+    t0 = time.perf_counter()
+    res = observation_matrix(jax.random.PRNGKey(0), means, covs, n)
+    res.probs.block_until_ready()
+    compile_s = time.perf_counter() - t0
+    jax_times = []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        res = observation_matrix(jax.random.PRNGKey(r + 1), means, covs, n)
+        res.probs.block_until_ready()
+        jax_times.append(time.perf_counter() - t0)
+
+    rng = np.random.default_rng(0)
+    np_times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        ref = numpy_observation_matrix(rng, means, covs, n)
+        np_times.append(time.perf_counter() - t0)
+
+    jax_s, np_s = min(jax_times), min(np_times)
+    diff = np.abs(np.asarray(res.probs) - ref).max()
+    print(f"observation matrix, K=6, D=9, {n} samples per state, {jax.device_count()} "
+          f"{jax.devices()[0].platform} device(s)")
+    print(f"  jax   (first call incl. compile) {compile_s:8.3f} s")
+    print(f"  jax   best of {args.repeats}                {jax_s:8.3f} s")
+    print(f"  numpy best of {args.repeats}                {np_s:8.3f} s")
+    print(f"  ratio numpy / jax                {np_s / jax_s:8.2f}x  (target >= 10x, jax < 1 s)")
+    print(f"  max |P_jax - P_numpy| = {diff:.2e} (max MC stderr {float(res.stderr.max()):.2e})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,487 @@
+"""Observation function: ML decoding of frames and its Monte Carlo confusion matrix.
+
+The paper (Sec. IV-B) maps a frame `y_t` to the discrete observation
+`o(t) = argmax_j N(y_t; mu_j, Sigma_j)` and estimates `E[i, j] = P(o = j | s = i)` by drawing
+`num_samples` frames from state i's Gaussian and decoding them. Here every entry also carries its
+binomial Monte Carlo standard error `sqrt(p (1 - p) / n)`, a per-entry confidence interval
+(Wilson or Clopper-Pearson) and a simultaneous (Bonferroni) one: the paper's future work names
+the uncertainty of the observation function, and these are it.
+
+Decision rule details:
+- log-densities are computed through precision Cholesky factors `W_k = L_k^{-1}`
+  (`Sigma_k = L_k L_k^T`): `log N(y; mu_k, Sigma_k) = -0.5 ||W_k (y - mu_k)||^2
+  - sum(log diag L_k) - D/2 log(2 pi)`;
+- ties (probability zero for continuous frames) go to the lowest state index (`argmax`).
+
+AR emissions (BP-AR-HMM). The likelihood of a frame depends on its lags, so the rule decodes a
+frame *given its observed lags* `x_t = (y_{t-1}, ..., y_{t-r})`:
+`o(t) = argmax_k N(y_t; sum_j A_{j,k} y_{t-j} + b_k, Sigma_k)` (`ml_decode_ar`). Its confusion
+matrix is not a property of the parameters alone: it depends on where the lags are. The Monte
+Carlo estimate `observation_matrix_ar` is therefore *conditional on a lag distribution supplied
+by the user*: for true state i, a lag window is drawn uniformly from `lags[i]` (for instance the
+windows preceding the frames segmented as state i), then `y ~ N(A_i x + b_i, Sigma_i)`, then
+decoded. The lagged frames are taken as observed exactly (no error propagates through them).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+__all__ = [
+    "ObservationMatrix",
+    "binomial_interval",
+    "gaussian_log_likelihoods",
+    "ml_decode",
+    "ml_decode_ar",
+    "observation_matrix",
+    "observation_matrix_ar",
+]
+
+METHODS = ("wilson", "clopper-pearson")
+SIMULTANEOUS = ("matrix", "row")
+# Elements of the largest [chunk, K, D] intermediate per true state; bounds memory at any n.
+_CHUNK_ELEMENTS = 2**21
+
+
+class ObservationMatrix(NamedTuple):
+    """Monte Carlo estimate of `E[i, j] = P(decode j | true state i)`; all arrays `[K, K]`.
+
+    `probs` frequencies, `stderr` binomial standard errors `sqrt(p (1 - p) / n)`, `lower` /
+    `upper` per-entry intervals at `confidence`, `simultaneous_lower` / `simultaneous_upper`
+    Bonferroni intervals holding jointly over the whole matrix (`simultaneous="matrix"`, K*K
+    entries) or over each row (`"row"`, K entries), `counts` the raw decoded counts,
+    `num_samples` the number of draws per true state.
+    """
+
+    probs: jax.Array
+    stderr: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    simultaneous_lower: jax.Array
+    simultaneous_upper: jax.Array
+    counts: jax.Array
+    num_samples: int
+    confidence: float
+    method: str
+    simultaneous: str
+
+
+# ----------------------------------------------------------------------------- pure cores
+
+
+def _precision_factors(covs):
+    """Inverse Cholesky factors `W[K,D,D]` (W_k Sigma_k W_k^T = I) and `log|L_k|` `[K]`."""
+    chol = jnp.linalg.cholesky(covs)
+    eye = jnp.broadcast_to(jnp.eye(covs.shape[-1], dtype=covs.dtype), covs.shape)
+    inv_chol = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+    half_logdet = jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    return chol, inv_chol, half_logdet
+
+
+def _log_lik_from_residuals(resid, inv_chol, half_logdet):
+    """`resid[..., K, D]` (y - mean_k) -> log N `[..., K]`."""
+    dim = resid.shape[-1]
+    white = jnp.einsum("kij,...kj->...ki", inv_chol, resid)
+    quad = jnp.sum(white**2, axis=-1)
+    return -0.5 * quad - half_logdet - 0.5 * dim * jnp.log(2 * jnp.pi).astype(resid.dtype)
+
+
+@jax.jit
+def gaussian_log_likelihoods(y, means, covs):
+    """`log N(y; mu_k, Sigma_k)` for every state: `y[..., D]` -> `[..., K]` (no validation)."""
+    _, inv_chol, half_logdet = _precision_factors(covs)
+    return _log_lik_from_residuals(y[..., None, :] - means, inv_chol, half_logdet)
+
+
+@jax.jit
+def _ml_decode(y, means, covs):
+    return jnp.argmax(gaussian_log_likelihoods(y, means, covs), axis=-1).astype(jnp.int32)
+
+
+@jax.jit
+def _ml_decode_ar(y, lags, coefs, offsets, covs):
+    _, inv_chol, half_logdet = _precision_factors(covs)
+    # mean_k = sum_j A_{j,k} y_{t-j} + b_k for every state k: [..., K, D]
+    pred = jnp.einsum("krij,...rj->...ki", coefs, lags) + offsets
+    log_lik = _log_lik_from_residuals(y[..., None, :] - pred, inv_chol, half_logdet)
+    return jnp.argmax(log_lik, axis=-1).astype(jnp.int32)
+
+
+def _fast_key(key):
+    """A counter-based `rbg` key derived deterministically from any user key.
+
+    XLA's RngBitGenerator makes bits several times faster than threefry on CPU; the Monte Carlo
+    draws are the whole cost of `observation_matrix`.
+    """
+    return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+
+
+def _box_muller_normal(key, shape, dtype):
+    """Standard normals by Box-Muller from 32-bit uniforms (cheaper than erfinv on CPU).
+
+    `u1 = (bits + 0.5) 2^-32` lies in (0, 1], so the radius is finite (at most ~6.8: the
+    truncated tail has probability ~1e-10, far below any Monte Carlo resolution here).
+    """
+    size = math.prod(shape)
+    bits = jax.random.bits(key, (2, (size + 1) // 2), jnp.uint32)
+    u1 = (bits[0].astype(dtype) + 0.5) * (2.0**-32)
+    u2 = bits[1].astype(dtype) * (2.0**-32)
+    radius = jnp.sqrt(-2.0 * jnp.log(u1))
+    angle = (2.0 * jnp.pi) * u2
+    z = jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])
+    return z[:size].reshape(shape)
+
+
+def _chunk_counts(num_states, score_chunk, key, num_samples, chunk_size):
+    """Sum one-hot decodes over ceil(n / chunk) chunks of `score_chunk(key_c) -> [K_true, C, K]`.
+
+    Memory is one chunk whatever `num_samples`; the tail of the last chunk is masked out.
+    """
+    num_chunks = -(-num_samples // chunk_size)
+
+    def body(c, counts):
+        scores = score_chunk(jax.random.fold_in(key, c))
+        decoded = jnp.argmax(scores, axis=-1)  # [K_true, C]
+        valid = jnp.arange(chunk_size) < (num_samples - c * chunk_size)
+        onehot = (decoded[..., None] == jnp.arange(num_states)) & valid[:, None]
+        return counts + jnp.sum(onehot, axis=1, dtype=jnp.int32)
+
+    init = jnp.zeros((num_states, num_states), dtype=jnp.int32)
+    return jax.lax.fori_loop(0, num_chunks, body, init)
+
+
+@partial(jax.jit, static_argnames=("num_samples", "chunk_size"))
+def _gaussian_counts(key, means, covs, num_samples, chunk_size):
+    """Counts `[K, K]` of ML decodes of `num_samples` draws from each state's Gaussian."""
+    num_states, dim = means.shape
+    chol, inv_chol, half_logdet = _precision_factors(covs)
+    # y = mu_i + L_i z  =>  W_k (y - mu_k) = (W_k L_i) z + W_k (mu_i - mu_k): one matmul per
+    # chunk against G_i = [W_1 L_i | ... | W_K L_i]^T of shape [D, K*D].
+    gain = jnp.einsum("kab,ibc->ikac", inv_chol, chol)  # [i, k, D, D]
+    gain = jnp.transpose(gain, (0, 3, 1, 2)).reshape(num_states, dim, num_states * dim)
+    shift = jnp.einsum("kab,ikb->ika", inv_chol, means[:, None, :] - means[None, :, :])
+    shift = shift.reshape(num_states, 1, num_states * dim)
+
+    def score_chunk(key_c):
+        z = _box_muller_normal(key_c, (num_states, chunk_size, dim), means.dtype)
+        white = (jnp.matmul(z, gain) + shift).reshape(num_states, chunk_size, num_states, dim)
+        return -0.5 * jnp.sum(white**2, axis=-1) - half_logdet
+
+    return _chunk_counts(num_states, score_chunk, _fast_key(key), num_samples, chunk_size)
+
+
+@partial(jax.jit, static_argnames=("num_samples", "chunk_size"))
+def _ar_counts(key, lag_pool, pool_sizes, coefs, offsets, covs, num_samples, chunk_size):
+    """AR counts `[K, K]`; `lag_pool[K, M, r, D]` padded, `pool_sizes[K]` valid windows."""
+    num_states, _, _, dim = lag_pool.shape
+    chol, inv_chol, half_logdet = _precision_factors(covs)
+
+    def score_chunk(key_c):
+        key_idx, key_noise = jax.random.split(key_c)
+        idx = jax.random.randint(key_idx, (num_states, chunk_size), 0, pool_sizes[:, None])
+        lags = jnp.take_along_axis(lag_pool, idx[:, :, None, None], axis=1)  # [K, C, r, D]
+        pred = jnp.einsum("krij,scrj->scki", coefs, lags) + offsets  # [K_true, C, K, D]
+        z = jax.random.normal(key_noise, (num_states, chunk_size, dim), dtype=coefs.dtype)
+        true_pred = pred[jnp.arange(num_states), :, jnp.arange(num_states)]  # [K_true, C, D]
+        y = true_pred + jnp.einsum("sij,scj->sci", chol, z)
+        return _log_lik_from_residuals(y[:, :, None, :] - pred, inv_chol, half_logdet)
+
+    return _chunk_counts(num_states, score_chunk, key, num_samples, chunk_size)
+
+
+# ------------------------------------------------------------------------------ intervals
+
+
+def binomial_interval(counts, num_trials, confidence, method="wilson"):
+    """Two-sided interval for a binomial proportion; `counts` array, returns (lower, upper).
+
+    "wilson": score interval (good coverage, never outside [0, 1]); "clopper-pearson": exact
+    beta-quantile interval (coverage >= confidence, conservative). Float64 NumPy.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    k = np.asarray(counts, dtype=np.float64)
+    n = float(num_trials)
+    tail = 0.5 * (1.0 - confidence)
+    if method == "wilson":
+        z = stats.norm.isf(tail)
+        p = k / n
+        denom = 1.0 + z**2 / n
+        centre = (p + z**2 / (2 * n)) / denom
+        half = z / denom * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2))
+        # the score interval contains p; min/max only guard against rounding at p = 0 or 1
+        lower = np.clip(np.minimum(centre - half, p), 0.0, 1.0)
+        return lower, np.clip(np.maximum(centre + half, p), 0.0, 1.0)
+    lower = np.where(k > 0, stats.beta.ppf(tail, k, n - k + 1), 0.0)
+    upper = np.where(k < n, stats.beta.ppf(1 - tail, k + 1, n - k), 1.0)
+    return np.nan_to_num(lower, nan=0.0), np.nan_to_num(upper, nan=1.0)
+
+
+def _summarise(counts, num_samples, dtype, confidence, method, simultaneous):
+    counts_np = np.asarray(counts, dtype=np.int64)
+    num_states = counts_np.shape[0]
+    probs = counts_np / num_samples
+    stderr = np.sqrt(probs * (1 - probs) / num_samples)
+    lower, upper = binomial_interval(counts_np, num_samples, confidence, method)
+    num_tests = num_states * num_states if simultaneous == "matrix" else num_states
+    joint = 1.0 - (1.0 - confidence) / num_tests  # Bonferroni
+    sim_lower, sim_upper = binomial_interval(counts_np, num_samples, joint, method)
+    as_dtype = partial(jnp.asarray, dtype=dtype)
+    return ObservationMatrix(
+        probs=as_dtype(probs),
+        stderr=as_dtype(stderr),
+        lower=as_dtype(lower),
+        upper=as_dtype(upper),
+        simultaneous_lower=as_dtype(sim_lower),
+        simultaneous_upper=as_dtype(sim_upper),
+        counts=jnp.asarray(counts_np),
+        num_samples=int(num_samples),
+        confidence=float(confidence),
+        method=method,
+        simultaneous=simultaneous,
+    )
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _float_array(x):
+    arr = jnp.asarray(x)
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))
+    return arr
+
+
+def _check_params(means, covs):
+    means = _float_array(means)
+    covs = _float_array(covs)
+    dtype = jnp.result_type(means.dtype, covs.dtype)
+    means, covs = means.astype(dtype), covs.astype(dtype)
+    if means.ndim != 2:
+        raise ValueError(f"means must have shape [K, D], got shape {means.shape}")
+    num_states, dim = means.shape
+    if num_states < 1 or dim < 1:
+        raise ValueError(f"means must have K >= 1 states and D >= 1 dims, got {means.shape}")
+    if covs.shape != (num_states, dim, dim):
+        raise ValueError(
+            f"covs must have shape [K, D, D] = {(num_states, dim, dim)} to match means, "
+            f"got {covs.shape}"
+        )
+    _check_covs(covs, "covs")
+    if not np.all(np.isfinite(np.asarray(means))):
+        bad = int(np.argwhere(~np.isfinite(np.asarray(means)))[0, 0])
+        raise ValueError(f"means[{bad}] (state {bad}) has non-finite entries")
+    return means, covs
+
+
+def _check_covs(covs, name):
+    """Each covariance symmetric, finite, positive definite and not numerically singular."""
+    c = np.asarray(covs, dtype=np.float64)
+    eps = float(jnp.finfo(covs.dtype).eps)
+    for k in range(c.shape[0]):
+        ck = c[k]
+        if not np.all(np.isfinite(ck)):
+            raise ValueError(f"{name}[{k}] (state {k}) has non-finite entries")
+        scale = max(np.max(np.abs(ck)), np.finfo(np.float64).tiny)
+        if np.max(np.abs(ck - ck.T)) > 1e3 * eps * scale:
+            raise ValueError(f"{name}[{k}] (state {k}) is not symmetric")
+        eig = np.linalg.eigvalsh(0.5 * (ck + ck.T))
+        if eig[0] <= 0:
+            raise ValueError(
+                f"{name}[{k}] (state {k}) is not positive definite "
+                f"(smallest eigenvalue {eig[0]:.3g})"
+            )
+        if eig[0] <= ck.shape[0] * eps * eig[-1]:
+            raise ValueError(
+                f"{name}[{k}] (state {k}) is numerically singular "
+                f"(eigenvalue ratio {eig[0] / eig[-1]:.3g} in {covs.dtype})"
+            )
+
+
+def _check_mc_options(num_samples, chunk_size, confidence, method, simultaneous, per_sample):
+    if isinstance(num_samples, bool) or not isinstance(num_samples, (int, np.integer)):
+        raise TypeError(f"num_samples must be an int, got {num_samples!r}")
+    num_samples = int(num_samples)
+    if num_samples < 1:
+        raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+    if num_samples >= 2**31:
+        raise ValueError(f"num_samples must be < 2**31 (int32 counts), got {num_samples}")
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if simultaneous not in SIMULTANEOUS:
+        raise ValueError(f"simultaneous must be one of {SIMULTANEOUS}, got {simultaneous!r}")
+    if chunk_size is None:
+        chunk_size = max(256, _CHUNK_ELEMENTS // max(per_sample, 1))
+    elif isinstance(chunk_size, bool) or not isinstance(chunk_size, (int, np.integer)):
+        raise TypeError(f"chunk_size must be an int, got {chunk_size!r}")
+    elif chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    return num_samples, int(min(chunk_size, num_samples))
+
+
+# -------------------------------------------------------------------------------- public
+
+
+def ml_decode(y, means, covs):
+    """ML decision rule `argmax_j log N(y; mu_j, Sigma_j)`: `y[..., D]` -> int32 `[...]`.
+
+    `means[K, D]`, `covs[K, D, D]` (SPD). Ties go to the lowest index. NaN frames decode to 0;
+    mask them before use.
+    """
+    means, covs = _check_params(means, covs)
+    y = jnp.asarray(y, dtype=means.dtype)
+    if y.ndim < 1 or y.shape[-1] != means.shape[1]:
+        raise ValueError(f"y must have shape [..., D] with D = {means.shape[1]}, got {y.shape}")
+    return _ml_decode(y, means, covs)
+
+
+def observation_matrix(
+    key,
+    means,
+    covs,
+    num_samples: int = 10**6,
+    *,
+    chunk_size: int | None = None,
+    confidence: float = 0.95,
+    method: str = "wilson",
+    simultaneous: str = "matrix",
+) -> ObservationMatrix:
+    """Monte Carlo confusion matrix of the ML rule for Gaussian emissions.
+
+    Args:
+      key: PRNG key (any impl); an `rbg` key derived from it drives the draws, chunk c
+        using `fold_in(.., c)`.
+      means: `[K, D]` state means.  covs: `[K, D, D]` SPD covariances.
+      num_samples: draws *per true state* (the paper uses 10**6).
+      chunk_size: draws per state per chunk (memory bound); default keeps about
+        2**21 elements in the largest intermediate. Results are deterministic given
+        `key` and `chunk_size`.
+      confidence: level of the per-entry intervals.
+      method: "wilson" or "clopper-pearson".
+      simultaneous: Bonferroni family for the simultaneous intervals, "matrix" (K*K entries)
+        or "row" (the K entries of each row).
+
+    Returns:
+      ObservationMatrix with `probs[i, j] ~ P(decode j | state i)` and its uncertainty.
+    """
+    means, covs = _check_params(means, covs)
+    num_states, dim = means.shape
+    num_samples, chunk_size = _check_mc_options(
+        num_samples, chunk_size, confidence, method, simultaneous, num_states * num_states * dim
+    )
+    counts = _gaussian_counts(key, means, covs, num_samples, chunk_size)
+    return _summarise(counts, num_samples, means.dtype, confidence, method, simultaneous)
+
+
+def _check_ar_params(coefs, covs, offsets):
+    coefs = _float_array(coefs)
+    if coefs.ndim != 4 or coefs.shape[-1] != coefs.shape[-2]:
+        raise ValueError(f"coefs must have shape [K, r, D, D], got {coefs.shape}")
+    num_states, _, dim, _ = coefs.shape
+    covs = _float_array(covs)
+    dtype = jnp.result_type(coefs.dtype, covs.dtype)
+    coefs, covs = coefs.astype(dtype), covs.astype(dtype)
+    if covs.shape != (num_states, dim, dim):
+        raise ValueError(f"covs must have shape {(num_states, dim, dim)}, got {covs.shape}")
+    _check_covs(covs, "covs")
+    if offsets is None:
+        offsets = jnp.zeros((num_states, dim), dtype)
+    offsets = jnp.asarray(offsets, dtype)
+    if offsets.shape != (num_states, dim):
+        raise ValueError(f"offsets must have shape {(num_states, dim)}, got {offsets.shape}")
+    if not np.all(np.isfinite(np.asarray(coefs))) or not np.all(np.isfinite(np.asarray(offsets))):
+        raise ValueError("coefs and offsets must be finite")
+    return coefs, covs, offsets
+
+
+def ml_decode_ar(y, lags, coefs, covs, *, offsets=None):
+    """ML rule for VAR(r) emissions, decoding a frame given its observed lags.
+
+    `o = argmax_k N(y; sum_j A_{j,k} y_{t-j} + b_k, Sigma_k)`.
+
+    Args:
+      y: `[..., D]` frames. lags: `[..., r, D]`, `lags[..., j-1, :] = y_{t-j}`.
+      coefs: `[K, r, D, D]`, `coefs[k, j-1] = A_{j,k}`. covs: `[K, D, D]` innovation covariances.
+      offsets: optional `[K, D]` intercepts `b_k` (default zero).
+    Returns: int32 `[...]`.
+    """
+    coefs, covs, offsets = _check_ar_params(coefs, covs, offsets)
+    _, order, dim, _ = coefs.shape
+    y = jnp.asarray(y, coefs.dtype)
+    lags = jnp.asarray(lags, coefs.dtype)
+    if y.ndim < 1 or y.shape[-1] != dim:
+        raise ValueError(f"y must have shape [..., D] with D = {dim}, got {y.shape}")
+    if lags.shape != y.shape[:-1] + (order, dim):
+        raise ValueError(f"lags must have shape {y.shape[:-1] + (order, dim)}, got {lags.shape}")
+    return _ml_decode_ar(y, lags, coefs, offsets, covs)
+
+
+def observation_matrix_ar(
+    key,
+    lags: Sequence,
+    coefs,
+    covs,
+    num_samples: int = 10**6,
+    *,
+    offsets=None,
+    chunk_size: int | None = None,
+    confidence: float = 0.95,
+    method: str = "wilson",
+    simultaneous: str = "matrix",
+) -> ObservationMatrix:
+    """Monte Carlo confusion matrix of `ml_decode_ar`, conditional on a lag distribution.
+
+    For true state i each draw picks a lag window uniformly from `lags[i]`, draws
+    `y ~ N(A_i x + b_i, Sigma_i)` and decodes it given `x`. So `probs[i, j]` estimates
+    `E_x[P(decode j | state i, lags x)]` with `x` from the user's empirical distribution
+    (e.g. the windows preceding the frames segmented as state i).
+
+    Args:
+      lags: sequence of K arrays, `lags[i]` of shape `[M_i, r, D]` (M_i >= 1, finite), or one
+        array `[K, M, r, D]`.
+      coefs, covs, offsets: as in `ml_decode_ar`.
+      num_samples, chunk_size, confidence, method, simultaneous: as in `observation_matrix`.
+    """
+    coefs, covs, offsets = _check_ar_params(coefs, covs, offsets)
+    num_states, order, dim, _ = coefs.shape
+    if len(lags) != num_states:
+        raise ValueError(f"lags must hold one lag pool per state ({num_states}), got {len(lags)}")
+    pools = []
+    for i, pool in enumerate(lags):
+        pool = np.asarray(pool, dtype=np.float64)
+        if pool.ndim != 3 or pool.shape[1:] != (order, dim) or pool.shape[0] < 1:
+            raise ValueError(
+                f"lags[{i}] (state {i}) must have shape [M, r, D] = [M >= 1, {order}, {dim}], "
+                f"got {pool.shape}"
+            )
+        if not np.all(np.isfinite(pool)):
+            raise ValueError(f"lags[{i}] (state {i}) has non-finite entries; drop masked frames")
+        pools.append(pool)
+    sizes = np.array([p.shape[0] for p in pools])
+    padded = np.zeros((num_states, sizes.max(), order, dim))
+    for i, pool in enumerate(pools):
+        padded[i, : sizes[i]] = pool
+    num_samples, chunk_size = _check_mc_options(
+        num_samples, chunk_size, confidence, method, simultaneous, num_states * num_states * dim
+    )
+    counts = _ar_counts(
+        key,
+        jnp.asarray(padded, coefs.dtype),
+        jnp.asarray(sizes, jnp.int32),
+        coefs,
+        offsets,
+        covs,
+        num_samples,
+        chunk_size,
+    )
+    return _summarise(counts, num_samples, coefs.dtype, confidence, method, simultaneous)
