@@ -1,0 +1,65 @@
+"""Planning benchmarks: exact DP on Tiger (H = 1..10) and the point-based solver on a random
+60-state, 60-observation, 3-action POMDP (H = 5, 10, 20).
+
+Prints seconds, alpha-vector counts and the gap between the point-based bounds; the baseline
+measured in the same run is the fast informed bound alone (its time and its gap), so the
+ratios say what the sawtooth refinement and the point-based lower bound buy.
+
+    .venv/bin/python benchmarks/bench_planning.py [--quick]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import jax
+import numpy as np
+
+from experiments.fig_policy_tree import tiger
+from inference.planning import fast_informed_bound, optimal_policy
+from models.pomdp import POMDP
+
+
+def driver_like(seed: int = 0, S: int = 60, A: int = 3, O: int = 60) -> POMDP:
+    """Random sparse-ish instance: Dirichlet(0.1) transitions, observations peaked on the true
+    state (like the driver POMDP, whose lane and environment are observed exactly)."""
+    rng = np.random.default_rng(seed)
+    T = rng.dirichlet(np.full(S, 0.1), (A, S))
+    E = 0.6 * np.eye(S, O) + 0.4 * rng.dirichlet(np.full(O, 0.2), S)
+    R = rng.uniform(-1.0, 1.0, (S, A))
+    return POMDP(T=T, E=E / E.sum(axis=1, keepdims=True), R=R, b0=np.full(S, 1.0 / S))
+
+
+def bench_tiger(max_h: int):
+    m = tiger()
+    print("exact DP on Tiger (act_first, discount 0.95): H, seconds, value, |Gamma_H|")
+    for H in range(1, max_h + 1):
+        t = time.perf_counter()
+        plan = optimal_policy(m, H, "exact", discount=0.95, convention="act_first")
+        dt = time.perf_counter() - t
+        print(f"  H={H:2d}  {dt:7.3f} s  V={plan.value:10.6f}  alphas={plan.info['num_alpha'][-1]}")
+
+
+def bench_point_based(horizons, num_beliefs: int):
+    m = driver_like()
+    print(f"point-based on a random {m.num_states}-state, {m.num_obs}-observation, "
+          f"{m.num_actions}-action POMDP (observe_first, undiscounted, {num_beliefs} beliefs)")
+    for H in horizons:
+        t = time.perf_counter()
+        fib = fast_informed_bound(m, H)
+        t_fib = time.perf_counter() - t
+        t = time.perf_counter()
+        plan = optimal_policy(m, H, "point_based", num_beliefs=num_beliefs,
+                              key=jax.random.PRNGKey(0))
+        dt = time.perf_counter() - t
+        gap, gap_fib = plan.upper - plan.value, fib - plan.value
+        print(f"  H={H:2d}  {dt:7.2f} s  lower={plan.value:9.4f}  upper={plan.upper:9.4f}  "
+              f"gap={gap:.4f} ({100 * gap / max(abs(plan.upper), 1e-12):.2f}%)  "
+              f"baseline FIB {t_fib:.2f} s gap={gap_fib:.4f}  gap ratio={gap / gap_fib:.3f}")
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    bench_tiger(6 if quick else 10)
+    bench_point_based((5,) if quick else (5, 10, 20), 128 if quick else 256)
