@@ -1,8 +1,9 @@
 """Benchmark: the 10^6-sample observation matrix (6 states, 9 dims) vs plain NumPy.
 
-Both estimate the same confusion matrix of the ML rule: NumPy draws with numpy.random, computes
-all K log-densities through precomputed inverse Cholesky factors and takes the argmax, in
-chunks; JAX runs `inference.observation.observation_matrix` (jit, chunked scan). Target: 10x
+All estimate the same confusion matrix of the ML rule. The main NumPy baseline is a tuned one:
+it draws with numpy.random, computes all K log-densities through precomputed inverse Cholesky
+factors in one matmul and takes the argmax, in chunks. A second, textbook baseline uses
+`multivariate_normal` draws and scipy's `logpdf` per state (one run: it is slow). JAX runs `inference.observation.observation_matrix` (jit, chunked scan). Target: 10x
 faster than NumPy and under 1 s on a 2-core CPU. Prints seconds and the ratio.
 
     python benchmarks/bench_observation.py [--num-samples 1000000] [--repeats 3]
@@ -48,6 +49,24 @@ def numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
     return counts / num_samples
 
 
+def textbook_numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
+    """Textbook NumPy/SciPy: multivariate_normal draws, scipy logpdf per state, argmax."""
+    from scipy.stats import multivariate_normal
+
+    num_states = means.shape[0]
+    dists = [multivariate_normal(means[k], covs[k]) for k in range(num_states)]
+    counts = np.zeros((num_states, num_states), dtype=np.int64)
+    for i in range(num_states):
+        done = 0
+        while done < num_samples:
+            m = min(chunk_size, num_samples - done)
+            y = rng.multivariate_normal(means[i], covs[i], size=m)
+            score = np.stack([d.logpdf(y) for d in dists], axis=1)
+            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
+            done += m
+    return counts / num_samples
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-samples", type=int, default=10**6)
@@ -74,6 +93,10 @@ def main(argv=None):
         ref = numpy_observation_matrix(rng, means, covs, n)
         np_times.append(time.perf_counter() - t0)
 
+    t0 = time.perf_counter()
+    textbook = textbook_numpy_observation_matrix(rng, means, covs, n)
+    textbook_s = time.perf_counter() - t0
+
     jax_s, np_s = min(jax_times), min(np_times)
     diff = np.abs(np.asarray(res.probs) - ref).max()
     print(f"observation matrix, K=6, D=9, {n} samples per state, {jax.device_count()} "
@@ -81,7 +104,10 @@ def main(argv=None):
     print(f"  jax   (first call incl. compile) {compile_s:8.3f} s")
     print(f"  jax   best of {args.repeats}                {jax_s:8.3f} s")
     print(f"  numpy best of {args.repeats}                {np_s:8.3f} s")
+    print(f"  textbook numpy/scipy (1 run)     {textbook_s:8.3f} s")
     print(f"  ratio numpy / jax                {np_s / jax_s:8.2f}x  (target >= 10x, jax < 1 s)")
+    print(f"  ratio textbook / jax             {textbook_s / jax_s:8.2f}x")
+    print(f"  max |P_numpy - P_textbook| = {np.abs(ref - textbook).max():.2e}")
     print(f"  max |P_jax - P_numpy| = {diff:.2e} (max MC stderr {float(res.stderr.max()):.2e})")
 
 

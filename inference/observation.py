@@ -160,20 +160,28 @@ def _chunk_counts(num_states, score_chunk, key, num_samples, chunk_size):
 
 @partial(jax.jit, static_argnames=("num_samples", "chunk_size"))
 def _gaussian_counts(key, means, covs, num_samples, chunk_size):
-    """Counts `[K, K]` of ML decodes of `num_samples` draws from each state's Gaussian."""
+    """Counts `[K, K]` of ML decodes of `num_samples` draws from each state's Gaussian.
+
+    Common random numbers: the same standard normals z drive every true state's draws
+    y_i = mu_i + L_i z. Each row is still an exact estimate from `num_samples` i.i.d. draws, so
+    per-entry and Bonferroni (simultaneous) intervals keep their coverage; only the rows become
+    correlated with one another. Drawing normals is the dominant cost, so this is K times
+    cheaper than independent draws per row.
+    """
     num_states, dim = means.shape
     chol, inv_chol, half_logdet = _precision_factors(covs)
     # y = mu_i + L_i z  =>  W_k (y - mu_k) = (W_k L_i) z + W_k (mu_i - mu_k): one matmul per
-    # chunk against G_i = [W_1 L_i | ... | W_K L_i]^T of shape [D, K*D].
+    # chunk against G = [W_k L_i]_(i,k) of shape [D, K*K*D].
     gain = jnp.einsum("kab,ibc->ikac", inv_chol, chol)  # [i, k, D, D]
-    gain = jnp.transpose(gain, (0, 3, 1, 2)).reshape(num_states, dim, num_states * dim)
+    gain = jnp.transpose(gain, (3, 0, 1, 2)).reshape(dim, num_states * num_states * dim)
     shift = jnp.einsum("kab,ikb->ika", inv_chol, means[:, None, :] - means[None, :, :])
-    shift = shift.reshape(num_states, 1, num_states * dim)
+    shift = shift.reshape(1, num_states * num_states * dim)
 
     def score_chunk(key_c):
-        z = _box_muller_normal(key_c, (num_states, chunk_size, dim), means.dtype)
-        white = (jnp.matmul(z, gain) + shift).reshape(num_states, chunk_size, num_states, dim)
-        return -0.5 * jnp.sum(white**2, axis=-1) - half_logdet
+        z = _box_muller_normal(key_c, (chunk_size, dim), means.dtype)
+        white = (z @ gain + shift).reshape(chunk_size, num_states, num_states, dim)
+        scores = -0.5 * jnp.sum(white**2, axis=-1) - half_logdet  # [C, K_true, K]
+        return jnp.transpose(scores, (1, 0, 2))
 
     return _chunk_counts(num_states, score_chunk, _fast_key(key), num_samples, chunk_size)
 
