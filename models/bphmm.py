@@ -1,0 +1,458 @@
+"""BP-HMM and BP-AR-HMM: a declarative NumPyro model (DESIGN.md, stage 1).
+
+Finite truncated beta process with ``L = config.num_features`` candidate features shared by
+``N`` sequences:
+
+    omega_k ~ Beta(ibp_mass / L, 1)                              "feature_weights"    [L]
+    f_ik ~ Bernoulli(omega_k)                                    "features"           [N, L]
+    eta^i_jk ~ Gamma(transition_concentration
+                     + stickiness * [j == k], 1)                 "transition_weights" [N, L, L]
+    theta_k ~ NIW (Gaussian) or MNIW (VAR(r))                    "emission_mean"/"ar_coef",
+                                                                 "emission_cov"       [L, ...]
+    z^i_1 ~ Uniform(active features of i),
+    z^i_t ~ pi^i_{z_{t-1}},  pi^i_j = eta^i_j * f_i / sum_k eta^i_jk f_ik    "states" [N, T]
+    y^i_t ~ N(mean_z, cov_z)  or  N(coef_z x_t, cov_z)           "obs"                [N, T, D]
+
+with optional Gamma hyperpriors on ``ibp_mass``, ``transition_concentration`` and
+``stickiness`` (sites of the same names). The normalised rows ``pi^i_j`` are the paper's
+``Dir([gamma, ..., gamma + kappa, ...] (x) f_i)``.
+
+Conventions:
+
+* ``mask[N, T]`` (True = observed). A masked frame is a missing observation: no likelihood,
+  but the chain runs through it. Transitions are scored only inside each sequence's *extent*
+  (frames ``0 .. last observed``, CONTRIBUTING.md), so trailing padding is neutral.
+* VAR(r): frames with ``t < r`` or with a missing lag are conditioned on (no likelihood). For
+  prior-predictive draws those frames are exogenous ``N(0, I)`` draws, independent of every
+  latent variable, so the generative model and the conditional likelihood agree.
+* A sequence with no active feature cannot emit anything: its state density is ``-inf`` and
+  the sampler never visits such a configuration (it has zero posterior probability for any
+  data). Prior-predictive draws can contain such sequences; their states are then drawn
+  uniformly over all ``L`` features (a convention only, documented so tests can exclude them).
+* ``ibp_concentration`` (the beta process ``c``) must be 1, the one-parameter form of
+  DESIGN.md; the sampler's conjugate updates assume it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpyro
+import numpyro.distributions as dist
+from jax import lax
+from jax.scipy.linalg import solve_triangular
+from numpyro.distributions import constraints
+
+from models import emissions as em
+
+__all__ = [
+    "AREmissions",
+    "BPHMMConfig",
+    "FeatureMarkovChain",
+    "GaussianEmissions",
+    "InverseWishart",
+    "bphmm_model",
+    "emission_sites",
+    "extent_mask",
+]
+
+_EMISSIONS = ("gaussian", "ar")
+
+
+@dataclass(frozen=True)
+class BPHMMConfig:
+    """Model and sampler settings of the BP-(AR-)HMM.
+
+    Model:
+      num_features: truncation L of the beta process (candidate shared behaviours).
+      emission: "gaussian" (BP-HMM) or "ar" (BP-AR-HMM, VAR(ar_order) with optional bias).
+      ibp_mass: beta-process mass (expected number of features per sequence ~ mass).
+      ibp_concentration: beta-process concentration c; only c = 1 is implemented.
+      transition_concentration: gamma, Gamma shape of every transition weight.
+      stickiness: kappa, extra Gamma shape on self-transitions.
+      resample_*: whether the sampler updates that hyperparameter; *_prior = (shape, rate) of
+        its Gamma hyperprior (used only when resampled).
+      prior_kappa, prior_dof, prior_cov_scale: NIW/MNIW prior on the emissions
+        (``models.emissions.default_niw/default_mniw``; ``prior_dof=None`` means D + 2,
+        E[cov] = prior_cov_scale * I). prior_col_precision: MNIW column precision.
+    Sampler:
+      init_num_features: features switched on at the data-driven start: 1 = one feature fitted
+        to all the data (the birth moves then add states; they do not create duplicates,
+        which would not raise the likelihood); n > 1 = n features fitted to random windows of
+        birth_window frames (duplicates then merge only slowly). None (default): 1 for
+        Gaussian emissions, num_features // 2 for VAR (short-window VAR births are accepted
+        too rarely in 9-D to split one global feature; measured in benchmarks/bench_bphmm.py).
+      num_birth_proposals: data-driven birth/death proposals per sweep.
+      birth_window: length (frames) of the data window a proposal is fitted to.
+      birth_sharpness: the birth proposal is the conjugate posterior given the window's
+        statistics multiplied by this weight (> 0): a proposal concentrated near the window's
+        own fit, so short windows are not swamped by the broad prior. Any weight gives a
+        valid MH move (the ratio uses the proposal's own density).
+      hyper_step_size: random-walk step (log scale) of the hyperparameter MH updates.
+    """
+
+    num_features: int = 20
+    emission: str = "gaussian"
+    ar_order: int = 1
+    ar_bias: bool = False
+    ibp_mass: float = 2.0
+    ibp_concentration: float = 1.0
+    transition_concentration: float = 1.0
+    stickiness: float = 10.0
+    resample_ibp_mass: bool = True
+    resample_transition_concentration: bool = True
+    resample_stickiness: bool = True
+    ibp_mass_prior: tuple = (2.0, 1.0)
+    transition_concentration_prior: tuple = (1.0, 1.0)
+    stickiness_prior: tuple = (1.0, 0.05)
+    prior_kappa: float = 0.1
+    prior_dof: float | None = None
+    prior_cov_scale: float = 1.0
+    prior_col_precision: float = 10.0
+    init_num_features: int | None = None
+    num_birth_proposals: int = 1
+    birth_window: int = 20
+    birth_sharpness: float = 3.0
+    hyper_step_size: float = 0.3
+
+    def __post_init__(self):
+        def fail(name, msg):
+            raise ValueError(f"BPHMMConfig.{name} {msg}, got {getattr(self, name)!r}")
+
+        for name in ("num_features", "ar_order", "birth_window"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                fail(name, "must be an integer >= 1")
+        if isinstance(self.num_birth_proposals, bool) or not isinstance(
+                self.num_birth_proposals, int) or self.num_birth_proposals < 0:
+            fail("num_birth_proposals", "must be an integer >= 0")
+        if self.emission not in _EMISSIONS:
+            fail("emission", f"must be one of {_EMISSIONS}")
+        for name in ("ibp_mass", "transition_concentration", "stickiness", "prior_kappa",
+                     "birth_sharpness",
+                     "prior_cov_scale", "prior_col_precision", "hyper_step_size"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                fail(name, "must be a finite number > 0")
+        if self.ibp_concentration != 1.0:
+            fail("ibp_concentration", "must be 1.0: the sampler implements the one-parameter "
+                 "beta process (c = 1) of DESIGN.md")
+        for name in ("ibp_mass_prior", "transition_concentration_prior", "stickiness_prior"):
+            value = getattr(self, name)
+            if (not isinstance(value, tuple) or len(value) != 2
+                    or not all(isinstance(v, (int, float)) and v > 0 for v in value)):
+                fail(name, "must be a tuple (shape, rate) of two numbers > 0")
+        if self.prior_dof is not None and not self.prior_dof > 0:
+            fail("prior_dof", "must be None or > D + 1")
+        n_init = self.init_num_features
+        if n_init is not None and (isinstance(n_init, bool) or not isinstance(n_init, int)
+                                   or not 1 <= n_init <= self.num_features):
+            fail("init_num_features", f"must be None or an integer in [1, num_features = "
+                 f"{self.num_features}]")
+        if self.num_features > 32767:
+            fail("num_features", "must be < 32768 (states are stored as int16)")
+
+    def replace(self, **changes) -> BPHMMConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def initial_features(self) -> int:
+        """Resolved ``init_num_features`` (see the class docstring)."""
+        if self.init_num_features is not None:
+            return self.init_num_features
+        return 1 if self.emission == "gaussian" else max(1, self.num_features // 2)
+
+    @property
+    def state_dtype(self):
+        """Compact integer dtype used to store the state sequences (int8 when L <= 127)."""
+        return jnp.int8 if self.num_features <= 127 else jnp.int16
+
+    def emission_prior(self, dim: int, dtype=None):
+        """The shared (unbatched) NIW or MNIW prior of the emission parameters."""
+        if self.emission == "gaussian":
+            return em.default_niw(dim, kappa=self.prior_kappa, dof=self.prior_dof,
+                                  cov_scale=self.prior_cov_scale, dtype=dtype)
+        return em.default_mniw(dim, self.ar_order, bias=self.ar_bias,
+                               col_precision=self.prior_col_precision, dof=self.prior_dof,
+                               cov_scale=self.prior_cov_scale, dtype=dtype)
+
+
+def emission_sites(config: BPHMMConfig) -> tuple[str, str]:
+    """Names of the two emission-parameter sites, in ``GaussianParams``/``ARParams`` order."""
+    return ("emission_mean", "emission_cov") if config.emission == "gaussian" else (
+        "ar_coef", "emission_cov")
+
+
+def extent_mask(mask) -> jax.Array:
+    """[N, T] bool: frames up to and including each sequence's last observed frame."""
+    t = mask.shape[-1]
+    idx = jnp.arange(t)
+    last = jnp.max(jnp.where(mask, idx, -1), axis=-1)
+    return idx[None, :] <= last[:, None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Custom distributions
+
+
+class InverseWishart(dist.Distribution):
+    """``IW(dof, scale)`` on ``[..., D, D]``: density ∝ |S|^{-(dof+D+1)/2} exp(-tr(scale S^-1)/2)."""
+
+    arg_constraints = {"dof": constraints.positive, "scale": constraints.positive_definite}
+    support = constraints.positive_definite
+
+    def __init__(self, dof, scale, *, validate_args=None):
+        batch = jnp.broadcast_shapes(jnp.shape(dof), jnp.shape(scale)[:-2])
+        self.dof = jnp.broadcast_to(dof, batch)
+        self.scale = jnp.broadcast_to(scale, batch + jnp.shape(scale)[-2:])
+        super().__init__(batch_shape=batch, event_shape=jnp.shape(scale)[-2:],
+                         validate_args=validate_args)
+
+    def sample(self, key, sample_shape=()):
+        shape = tuple(sample_shape) + self.batch_shape
+        dof = jnp.broadcast_to(self.dof, shape)
+        scale = jnp.broadcast_to(self.scale, shape + self.event_shape)
+        return em._sample_inv_wishart(key, dof, scale)
+
+    def log_prob(self, value):
+        return em._inv_wishart_log_prob(value, self.dof, self.scale)
+
+
+class FeatureMarkovChain(dist.Distribution):
+    """Markov chain restricted to each sequence's active features; event ``[T]``, batch ``[N]``.
+
+    ``z_1`` is uniform over the active features of the sequence, ``z_t ~ pi_{z_{t-1}}`` with
+    ``pi_j ∝ transition_weights[j] * features``. Transitions after the extent (``extent[N, T]``
+    False) are not scored. A sequence without active features has density ``-inf``.
+    """
+
+    arg_constraints = {}
+    support = constraints.independent(constraints.nonnegative_integer, 1)
+    is_discrete = True
+
+    def __init__(self, features, transition_weights, extent, *, validate_args=None):
+        self.features = jnp.asarray(features).astype(bool)  # [N, L]
+        self.transition_weights = transition_weights  # [N, L, L]
+        self.extent = extent  # [N, T]
+        super().__init__(batch_shape=self.features.shape[:-1],
+                         event_shape=extent.shape[-1:], validate_args=validate_args)
+
+    def _log_probs(self):
+        dtype = self.transition_weights.dtype
+        f = self.features.astype(dtype)
+        w = self.transition_weights * f[..., None, :]
+        # Guards keep a sequence without features at -inf rather than NaN (0 / 0).
+        w_sum = jnp.sum(w, -1, keepdims=True)
+        f_sum = jnp.sum(f, -1, keepdims=True)
+        log_trans = jnp.log(w) - jnp.log(jnp.where(w_sum > 0, w_sum, 1.0))
+        log_init = jnp.log(f) - jnp.log(jnp.where(f_sum > 0, f_sum, 1.0))
+        return log_init, log_trans
+
+    def sample(self, key, sample_shape=()):
+        if sample_shape != ():
+            raise NotImplementedError("FeatureMarkovChain.sample supports sample_shape=() only")
+        log_init, log_trans = self._log_probs()
+        # A sequence without features: uniform over all L (documented convention).
+        empty = ~jnp.any(self.features, -1)
+        log_init = jnp.where(empty[:, None], 0.0, log_init)
+        log_trans = jnp.where(empty[:, None, None], 0.0, log_trans)
+        num_seq, num_frames = self.extent.shape
+        key_init, key_steps = jax.random.split(key)
+        z0 = jax.random.categorical(key_init, log_init)
+
+        def step(z_prev, k):
+            rows = jnp.take_along_axis(log_trans, z_prev[:, None, None], axis=1)[:, 0]
+            z = jax.random.categorical(k, rows)
+            return z, z
+
+        keys = jax.random.split(key_steps, max(num_frames - 1, 1))[: num_frames - 1]
+        _, zs = lax.scan(step, z0, keys)
+        return jnp.concatenate([z0[:, None], zs.T], axis=1).astype(jnp.int32)
+
+    def log_prob(self, value):
+        log_init, log_trans = self._log_probs()
+        z = jnp.asarray(value).astype(jnp.int32)
+        first = jnp.take_along_axis(log_init, z[:, :1], axis=1)[:, 0]
+        rows = jnp.take_along_axis(log_trans, z[:, :-1, None], axis=1)  # [N, T-1, L]
+        steps = jnp.take_along_axis(rows, z[:, 1:, None], axis=2)[..., 0]
+        steps = jnp.where(self.extent[:, 1:], steps, 0.0)
+        lp = first + jnp.sum(steps, axis=-1)
+        return jnp.where(jnp.any(self.features, -1), lp, -jnp.inf)
+
+
+def _gather_chol(cov, z):
+    """Cholesky factor of cov[z] for every frame: cov[L,D,D], z[N,T] -> [N,T,D,D]."""
+    return jnp.linalg.cholesky(cov)[z]
+
+
+def _masked_mvn(resid, chol_frames, usable):
+    """sum over usable frames of log N(resid; 0, L L^T); resid[N,T,D] -> [N]."""
+    d = resid.shape[-1]
+    w = solve_triangular(chol_frames, resid[..., None], lower=True)[..., 0]
+    logdet = 2 * jnp.sum(jnp.log(jnp.diagonal(chol_frames, axis1=-2, axis2=-1)), -1)
+    lp = -0.5 * (d * math.log(2 * math.pi) + logdet + jnp.sum(w * w, -1))
+    return jnp.sum(jnp.where(usable, lp, 0.0), axis=-1)
+
+
+class GaussianEmissions(dist.Distribution):
+    """``y_t ~ N(mean_{z_t}, cov_{z_t})`` at observed frames; event ``[T, D]``, batch ``[N]``."""
+
+    arg_constraints = {}
+    support = constraints.independent(constraints.real, 2)
+
+    def __init__(self, mean, cov, states, mask, *, validate_args=None):
+        self.state_mean, self.state_cov = mean, cov
+        self.states = jnp.asarray(states).astype(jnp.int32)
+        self.mask = mask
+        super().__init__(batch_shape=mask.shape[:1],
+                         event_shape=mask.shape[1:] + mean.shape[-1:],
+                         validate_args=validate_args)
+
+    def sample(self, key, sample_shape=()):
+        if sample_shape != ():
+            raise NotImplementedError("GaussianEmissions.sample supports sample_shape=() only")
+        chol = _gather_chol(self.state_cov, self.states)
+        eps = jax.random.normal(key, self.states.shape + self.state_mean.shape[-1:],
+                                self.state_mean.dtype)
+        return self.state_mean[self.states] + jnp.einsum("ntij,ntj->nti", chol, eps)
+
+    def log_prob(self, value):
+        y = jnp.where(self.mask[..., None], value, 0.0)  # NaN at masked frames never leaks
+        resid = y - self.state_mean[self.states]
+        return _masked_mvn(resid, _gather_chol(self.state_cov, self.states), self.mask)
+
+
+class AREmissions(dist.Distribution):
+    """VAR(order): ``y_t ~ N(coef_{z_t} x_t, cov_{z_t})`` at usable frames (``ar_mask``).
+
+    Event ``[T, D]``, batch ``[N]``. Frames that are not usable are conditioned on; ``sample``
+    draws them as exogenous ``N(0, I)`` (independent of every latent variable).
+    """
+
+    arg_constraints = {}
+    support = constraints.independent(constraints.real, 2)
+
+    def __init__(self, coef, cov, states, mask, order, bias, *, validate_args=None):
+        self.coef, self.state_cov = coef, cov
+        self.states = jnp.asarray(states).astype(jnp.int32)
+        self.mask, self.order, self.bias = mask, order, bias
+        super().__init__(batch_shape=mask.shape[:1],
+                         event_shape=mask.shape[1:] + coef.shape[-2:-1],
+                         validate_args=validate_args)
+
+    def sample(self, key, sample_shape=()):
+        if sample_shape != ():
+            raise NotImplementedError("AREmissions.sample supports sample_shape=() only")
+        num_seq, num_frames = self.states.shape
+        d, r = self.coef.shape[-2], self.order
+        usable = em._ar_mask(self.mask, r)
+        chol = _gather_chol(self.state_cov, self.states)
+        noise = jnp.einsum("ntij,ntj->nti", chol,
+                           jax.random.normal(key, (num_seq, num_frames, d), self.coef.dtype))
+        exo = jax.random.normal(jax.random.fold_in(key, 1), (num_seq, num_frames, d),
+                                self.coef.dtype)
+        coef_t = jnp.swapaxes(self.coef[self.states], 0, 1)  # [T, N, D, P]
+
+        def step(lags, inp):
+            coef, e, x0, ok = inp  # lags [N, r, D], newest first
+            x = lags.reshape(num_seq, r * d)
+            if self.bias:
+                x = jnp.concatenate([x, jnp.ones((num_seq, 1), x.dtype)], -1)
+            y_t = jnp.where(ok[:, None], jnp.einsum("ndp,np->nd", coef, x) + e, x0)
+            lags = jnp.concatenate([y_t[:, None], lags[:, :-1]], axis=1)
+            return lags, y_t
+
+        lags0 = jnp.zeros((num_seq, r, d), self.coef.dtype)
+        _, ys = lax.scan(step, lags0, (coef_t, jnp.swapaxes(noise, 0, 1),
+                                       jnp.swapaxes(exo, 0, 1), usable.T))
+        return jnp.swapaxes(ys, 0, 1)
+
+    def log_prob(self, value):
+        y = jnp.where(self.mask[..., None], value, 0.0)
+        x = em._lagged_design(y, self.order, self.bias)
+        usable = em._ar_mask(self.mask, self.order)
+        pred = jnp.einsum("ntdp,ntp->ntd", self.coef[self.states], x)
+        return _masked_mvn(y - pred, _gather_chol(self.state_cov, self.states), usable)
+
+
+# ---------------------------------------------------------------------------------------------
+# The model
+
+
+def _hyper(name, value, resample, prior):
+    if resample:
+        return numpyro.sample(name, dist.Gamma(prior[0], prior[1]))
+    return value
+
+
+def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
+                num_frames=None, dim=None):
+    """The BP-(AR-)HMM as one NumPyro model.
+
+    Args:
+      y: [N, T, D] observations, or None for prior-predictive draws (then give
+        ``num_sequences``, ``num_frames`` and ``dim``).
+      mask: [N, T] bool (True = observed); default all observed.
+      config: a :class:`BPHMMConfig` (keyword).
+    Sample sites: see the module docstring. The observation site is "obs".
+    """
+    if y is not None:
+        num_sequences, num_frames, dim = jnp.shape(y)
+    elif None in (num_sequences, num_frames, dim):
+        raise ValueError("bphmm_model with y=None needs num_sequences, num_frames and dim")
+    if mask is None:
+        mask = jnp.ones((num_sequences, num_frames), bool)
+    dtype = jnp.result_type(float) if y is None else jnp.result_type(y)
+    num_features = config.num_features
+
+    ibp_mass = _hyper("ibp_mass", config.ibp_mass, config.resample_ibp_mass,
+                      config.ibp_mass_prior)
+    gamma = _hyper("transition_concentration", config.transition_concentration,
+                   config.resample_transition_concentration,
+                   config.transition_concentration_prior)
+    kappa = _hyper("stickiness", config.stickiness, config.resample_stickiness,
+                   config.stickiness_prior)
+
+    omega = numpyro.sample(
+        "feature_weights",
+        dist.Beta(jnp.full(num_features, ibp_mass / num_features, dtype), 1.0).to_event(1))
+    features = numpyro.sample(
+        "features", dist.Bernoulli(probs=jnp.broadcast_to(omega, (num_sequences, num_features)))
+        .to_event(2))
+    shape = gamma + kappa * jnp.eye(num_features, dtype=dtype)
+    eta = numpyro.sample(
+        "transition_weights",
+        dist.Gamma(jnp.broadcast_to(shape, (num_sequences, num_features, num_features)), 1.0)
+        .to_event(3))
+
+    prior = config.emission_prior(dim, dtype)
+    cov_site = numpyro.sample(
+        "emission_cov",
+        InverseWishart(jnp.broadcast_to(prior.dof, (num_features,)),
+                       jnp.broadcast_to(prior.scale, (num_features, dim, dim))).to_event(1))
+    if config.emission == "gaussian":
+        mean = numpyro.sample(
+            "emission_mean",
+            dist.MultivariateNormal(jnp.broadcast_to(prior.loc, (num_features, dim)),
+                                    covariance_matrix=cov_site / prior.kappa).to_event(1))
+    else:
+        col_cov = jnp.linalg.inv(prior.col_precision)
+        coef = numpyro.sample(
+            "ar_coef",
+            dist.MatrixNormal(jnp.broadcast_to(prior.loc, (num_features,) + prior.loc.shape),
+                              jnp.linalg.cholesky(cov_site),
+                              jnp.broadcast_to(jnp.linalg.cholesky(col_cov),
+                                               (num_features,) + col_cov.shape)).to_event(1))
+
+    states = numpyro.sample("states", FeatureMarkovChain(features, eta, extent_mask(mask))
+                            .to_event(1))
+    if config.emission == "gaussian":
+        obs_dist = GaussianEmissions(mean, cov_site, states, mask)
+    else:
+        obs_dist = AREmissions(coef, cov_site, states, mask, config.ar_order, config.ar_bias)
+    return numpyro.sample("obs", obs_dist.to_event(1), obs=y)

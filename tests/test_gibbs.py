@@ -1,0 +1,196 @@
+"""fit_bphmm end to end: recovery, determinism, checkpoint resume, chains, outputs, bad input."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming, relabel_first_appearance
+from models import emissions as em
+from models.bphmm import BPHMMConfig
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Which of the six behaviours each sequence uses: some shared by all, some unique.
+USAGE = [(0, 1, 2, 3), (0, 1, 4), (0, 2, 5)]
+AR_COEF = np.array([0.2, -0.3, 0.5, 0.0, -0.5, 0.3])
+
+
+def six_state_data(emission, seed=0, num_frames=360, seg=30, dim=3):
+    """Six well-separated states; returns standardised y [3, T, D], true z, and the means."""
+    rng = np.random.default_rng(seed)
+    means = np.array([[4, 0, 0], [-4, 0, 0], [0, 4, 0], [0, -4, 0], [0, 0, 4], [0, 0, -4]],
+                     float)[:, :dim]
+    z = np.zeros((len(USAGE), num_frames), int)
+    y = np.zeros((len(USAGE), num_frames, dim))
+    for i, states in enumerate(USAGE):
+        # Every state of the sequence appears; the rest of the order is random.
+        seq = list(states) + list(rng.choice(states, num_frames // seg - len(states)))
+        rng.shuffle(seq)
+        z[i] = np.repeat(seq, seg)[:num_frames]
+        if emission == "gaussian":
+            y[i] = means[z[i]] + 0.5 * rng.standard_normal((num_frames, dim))
+        else:  # VAR(1) with state-specific dynamics and fixed point m_z
+            prev = means[z[i, 0]]
+            for t in range(num_frames):
+                a = AR_COEF[z[i, t]]
+                prev = a * prev + (1 - a) * means[z[i, t]] + 0.5 * rng.standard_normal(dim)
+                y[i, t] = prev
+    y = (y - y.mean((0, 1))) / y.std((0, 1))
+    return y.astype(np.float32), z
+
+
+@pytest.fixture(scope="module", params=["gaussian", "ar"])
+def recovery(request):
+    y, z = six_state_data(request.param)
+    config = BPHMMConfig(num_features=12, emission=request.param, ar_bias=True)
+    res = fit_bphmm(jax.random.PRNGKey(0), y, None, config, num_warmup=150, num_samples=50,
+                    progress_bar=False)
+    return request.param, y, z, res
+
+
+def test_recovery_six_states(recovery):
+    emission, y, z, res = recovery
+    ham = normalised_hamming(z, res.segmentation)
+    assert ham <= 0.05, f"{emission}: Hamming {ham:.3f}"
+    assert res.num_states == 6
+    assert max(res.num_states_posterior, key=res.num_states_posterior.get) == 6
+    # Relabelled in order of first appearance.
+    first = []
+    for lab in res.segmentation.ravel():
+        if lab not in first:
+            first.append(lab)
+    assert first == list(range(res.num_states))
+    params = res.emission_params()
+    cls = em.GaussianParams if emission == "gaussian" else em.ARParams
+    assert isinstance(params, cls) and params[0].shape[0] == 6
+    if emission == "gaussian":  # means of matched states close to the data's state means
+        for k in range(6):
+            frames = res.segmentation == k
+            np.testing.assert_allclose(params.mean[k], y[frames].mean(0), atol=0.15)
+
+
+def test_outputs_and_arviz(recovery):
+    import arviz as az
+
+    emission, y, z, res = recovery
+    idata = res.idata
+    assert {"lp", "num_active_states"} <= set(idata.sample_stats.data_vars)
+    assert idata.log_likelihood["y"].shape == (1, 50, 3)
+    assert np.isfinite(idata.sample_stats["lp"]).all()
+    assert res.samples["states"].dtype == np.int8
+    summary = az.summary(idata, var_names=["stickiness", "ibp_mass"], kind="stats")
+    assert list(summary.index) == ["stickiness", "ibp_mass"]
+    # log_likelihood is the forward marginal: it can only exceed log p(y, z | theta) terms.
+    assert np.all(res.stats["log_likelihood"].sum(-1) > res.stats["log_joint"])
+
+
+def test_normalised_hamming():
+    z = np.array([[0, 0, 1, 1, 2, 2]])
+    assert normalised_hamming(z, 5 - z) == 0.0  # any relabelling
+    assert normalised_hamming(z, np.zeros_like(z)) == pytest.approx(4 / 6)  # 2 labels unmatched
+    split = np.array([[0, 0, 1, 1, 2, 3]])  # one extra label: its frame is an error
+    assert normalised_hamming(z, split) == pytest.approx(1 / 6)
+    mask = np.array([[True] * 5 + [False]])
+    assert normalised_hamming(z, split, mask) == 0.0
+    relab, order = relabel_first_appearance(np.array([[7, 7, 3], [9, 3, 3]]))
+    np.testing.assert_array_equal(relab, [[0, 0, 1], [2, 1, 1]])
+    np.testing.assert_array_equal(order, [7, 3, 9])
+
+
+# ---------------------------------------------------------------------------------------------
+# Determinism and resume (tiny model, shared compiled sizes)
+
+TINY = BPHMMConfig(num_features=4, birth_window=5)
+
+
+def tiny_data():
+    y, z = six_state_data("gaussian", seed=3, num_frames=40, seg=10)
+    mask = np.ones(y.shape[:2], bool)
+    mask[1, 35:] = False  # trailing padding
+    mask[0, 12] = False  # an interior dropout
+    y[0, 12] = np.nan
+    return y[:2], mask[:2]
+
+
+def test_same_seed_and_checkpoint_resume(tmp_path):
+    y, mask = tiny_data()
+    key = jax.random.PRNGKey(4)
+    full = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, progress_bar=False)
+    ckpt = tmp_path / "run.pkl"
+    stopped = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, progress_bar=False,
+                        checkpoint=ckpt, checkpoint_every=4, stop_after=8)
+    assert stopped is None and ckpt.exists()
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+    resumed = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, progress_bar=False,
+                        checkpoint=ckpt, checkpoint_every=4)
+    for name, value in full.samples.items():
+        np.testing.assert_array_equal(resumed.samples[name], value, err_msg=name)
+    np.testing.assert_array_equal(resumed.stats["log_joint"], full.stats["log_joint"])
+    assert np.isfinite(full.stats["log_joint"]).all()
+    # log_joint is numpyro's log density of the whole model (obs site included).
+    kernel = BPHMMGibbs(TINY)
+    draw = {k: v[0, -1] for k, v in full.samples.items()}
+    np.testing.assert_allclose(float(kernel.model_log_density(draw, y, mask)),
+                               full.stats["log_joint"][0, -1], rtol=1e-4)
+    # A different run cannot silently reuse the checkpoint.
+    with pytest.raises(ValueError, match="different run"):
+        fit_bphmm(jax.random.PRNGKey(5), y, mask, TINY, num_warmup=4, num_samples=8,
+                  progress_bar=False, checkpoint=ckpt)
+
+
+def test_parallel_chains_in_subprocess():
+    code = textwrap.dedent("""
+        import os, jax, numpy as np
+        assert jax.device_count() == 2
+        from tests.test_gibbs import tiny_data, TINY
+        from inference.gibbs import fit_bphmm
+        y, mask = tiny_data()
+        res = fit_bphmm(jax.random.PRNGKey(1), y, mask, TINY, 2, 4, num_chains=2,
+                        chain_method="parallel", progress_bar=False)
+        assert res.samples["states"].shape == (2, 4) + y.shape[:2]
+        assert res.idata.posterior.sizes["chain"] == 2
+        assert np.isfinite(res.stats["log_joint"]).all()
+        assert not np.array_equal(res.samples["states"][0], res.samples["states"][1])
+        print("OK")
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               PYTHONPATH=str(REPO))
+    out = subprocess.run([sys.executable, "-W", "error", "-c", code], cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad input
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda y, m, c: (y[0], m, c), r"y must have shape \[N, T, D\]"),
+    (lambda y, m, c: (y, m[:, :-1], c), "mask must have shape"),
+    (lambda y, m, c: (y, m.astype(int), c), "mask must be boolean"),
+    (lambda y, m, c: (np.where(np.arange(40)[None, :, None] == 7, np.inf, y), m, c),
+     "sequence 0, frame 7"),
+    (lambda y, m, c: (y, np.where(np.arange(40)[None] < 39, False, m), c.replace(
+        emission="ar", ar_order=2)), "sequence 0 has 1 observed frames"),
+    (lambda y, m, c: (y, m, "gaussian"), "config must be a BPHMMConfig"),
+])
+def test_bad_input(change, match):
+    y, mask = tiny_data()
+    y = np.nan_to_num(y)
+    y, mask, config = change(y, mask, TINY)
+    with pytest.raises((ValueError, TypeError), match=match):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, config, 1, 1, progress_bar=False)
+
+
+def test_bad_run_sizes():
+    y, mask = tiny_data()
+    with pytest.raises(ValueError, match="num_samples"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 0)
+    with pytest.raises(ValueError, match="chain_method"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 1, chain_method="threads")

@@ -1,0 +1,201 @@
+"""Each Gibbs block of inference/gibbs.py against its analytic conditional (tiny models)."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from inference import gibbs as g
+
+P_FLOOR = 1e-4  # p-value floor of the goodness-of-fit tests
+
+
+def brute_marginal(f, eta, ll):
+    """log sum over all state paths restricted to the active features (numpy, float64)."""
+    num_frames, num_feat = ll.shape
+    active = np.flatnonzero(f)
+    if active.size == 0:
+        return -np.inf
+    w = eta * f[None, :]
+    trans = w / w.sum(1, keepdims=True)
+    total = 0.0
+    for path in itertools.product(active, repeat=num_frames):
+        p = 1.0 / active.size * np.exp(ll[0, path[0]])
+        for t in range(1, num_frames):
+            p *= trans[path[t - 1], path[t]] * np.exp(ll[t, path[t]])
+        total += p
+    return np.log(total)
+
+
+def tiny_problem(seed, num_seq=2, num_frames=5, num_feat=3):
+    rng = np.random.default_rng(seed)
+    eta = rng.gamma(1.0 + 3.0 * np.eye(num_feat), size=(num_seq, num_feat, num_feat))
+    ll = rng.normal(0.0, 1.5, size=(num_frames, num_seq, num_feat))
+    ll[2] = 0.0  # a masked / unusable frame
+    omega = rng.uniform(0.2, 0.8, num_feat)
+    return eta, ll, omega
+
+
+def test_marginal_matches_enumeration(x64):
+    eta, ll, _ = tiny_problem(0)
+    configs = [np.array(c, bool) for c in itertools.product([0, 1], repeat=3)]
+    for c1, c2 in zip(configs, configs[::-1]):
+        f = np.stack([c1, c2])
+        got = np.asarray(g._marginal(jnp.asarray(f), jnp.asarray(eta), jnp.asarray(ll)))
+        want = [brute_marginal(f[i], eta[i], ll[:, i]) for i in range(2)]
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def exact_sweep_distribution(f0, eta, ll, omega):
+    """P(f' | f0) of one sequential exact-Gibbs sweep over k (one sequence), by enumeration."""
+    num_feat = f0.size
+    probs = {}
+    for final in itertools.product([0, 1], repeat=num_feat):
+        p = 1.0
+        cur = f0.copy()
+        for k in range(num_feat):
+            on, off = cur.copy(), cur.copy()
+            on[k], off[k] = True, False
+            l_on, l_off = brute_marginal(on, eta, ll), brute_marginal(off, eta, ll)
+            w_on = omega[k] * np.exp(l_on)
+            w_off = (1 - omega[k]) * np.exp(l_off) if np.isfinite(l_off) else 0.0
+            p_on = w_on / (w_on + w_off)
+            p *= p_on if final[k] else 1 - p_on
+            cur[k] = bool(final[k])
+        probs[final] = p
+    return probs
+
+
+def chi_square_pvalue(counts, probs):
+    counts, probs = np.asarray(counts, float), np.asarray(probs, float)
+    keep = probs > 0
+    assert counts[~keep].sum() == 0, "a configuration of zero probability was drawn"
+    expected = probs[keep] * counts.sum()
+    return stats.chisquare(counts[keep], expected).pvalue
+
+
+def test_feature_sweep_matches_sequential_conditionals(x64):
+    eta, ll, omega = tiny_problem(1)
+    f0 = np.array([[True, False, True], [False, True, False]])
+    cur = g._marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
+    num_draws = 4000
+    keys = jax.random.split(jax.random.PRNGKey(3), num_draws)
+    sweep = jax.jit(jax.vmap(lambda k: g._update_features(
+        k, jnp.asarray(f0), cur, jnp.asarray(omega), jnp.asarray(eta), jnp.asarray(ll))))
+    f_new, cur_new = sweep(keys)
+    f_new = np.asarray(f_new)
+    # The cached marginal follows the accepted configuration.
+    i = 7
+    np.testing.assert_allclose(
+        np.asarray(cur_new[i]),
+        np.asarray(g._marginal(jnp.asarray(f_new[i]), jnp.asarray(eta), jnp.asarray(ll))),
+        rtol=1e-10)
+    assert f_new.any(-1).all(), "a sequence lost all its features"
+    for seq in range(2):
+        probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega)
+        cells = list(probs)
+        counts = [np.sum(np.all(f_new[:, seq] == np.array(c, bool), -1)) for c in cells]
+        assert chi_square_pvalue(counts, [probs[c] for c in cells]) > P_FLOOR
+
+
+def test_eta_update_moments():
+    num_seq, num_feat, num_frames = 2, 4, 30
+    rng = np.random.default_rng(2)
+    f = np.array([[1, 1, 0, 1], [0, 1, 1, 0]], bool)
+    z = np.stack([rng.choice(np.flatnonzero(f[i]), num_frames) for i in range(num_seq)])
+    extent = np.ones((num_seq, num_frames), bool)
+    extent[1, 20:] = False  # trailing padding adds no counts
+    gamma, kappa = 0.7, 3.0
+    num_draws = 4000
+    keys = jax.random.split(jax.random.PRNGKey(5), num_draws)
+    eta = np.asarray(jax.jit(jax.vmap(lambda k: g._update_eta(
+        k, jnp.asarray(z), jnp.asarray(f), jnp.asarray(extent), gamma, kappa)))(keys))
+    a = gamma + kappa * np.eye(num_feat)
+    for i in range(num_seq):
+        counts = np.zeros((num_feat, num_feat))
+        last = 30 if i == 0 else 20
+        for t in range(1, last):
+            counts[z[i, t - 1], z[i, t]] += 1
+        act = np.flatnonzero(f[i])
+        for j in range(num_feat):
+            if j in act:
+                alpha = a[j, act] + counts[j, act]
+                block = eta[:, i, j, act]
+                pi = block / block.sum(-1, keepdims=True)
+                mean_pi = alpha / alpha.sum()
+                var_pi = mean_pi * (1 - mean_pi) / (alpha.sum() + 1)
+                zscore = (pi.mean(0) - mean_pi) / np.sqrt(var_pi / num_draws)
+                assert np.all(np.abs(zscore) < 4.5), zscore
+                scale = block.sum(-1)  # Gamma(sum of prior shapes, 1): mean = var = shape
+                shape = a[j, act].sum()
+                assert abs(scale.mean() - shape) < 4.5 * np.sqrt(shape / num_draws)
+                others = np.setdiff1d(np.arange(num_feat), act)
+            else:
+                others = np.arange(num_feat)
+            for k in others:  # prior Gamma(a_jk, 1) outside the active block
+                x = eta[:, i, j, k]
+                assert stats.kstest(x, stats.gamma(a[j, k]).cdf).pvalue > P_FLOOR
+
+
+def test_omega_update_is_beta():
+    f = jnp.asarray(np.array([[1, 0, 1], [1, 0, 0], [1, 1, 0]], bool))
+    mass = 1.5
+    keys = jax.random.split(jax.random.PRNGKey(7), 5000)
+    omega = np.asarray(jax.jit(jax.vmap(lambda k: g._update_omega(k, f, mass)))(keys))
+    m = np.array([3, 1, 1])
+    for k in range(3):
+        dist = stats.beta(mass / 3 + m[k], 1 + 3 - m[k])
+        assert stats.kstest(omega[:, k], dist.cdf).pvalue > P_FLOOR
+
+
+def test_ibp_mass_conjugate_matches_grid(x64):
+    omega = jnp.asarray([0.9, 0.01, 0.3, 1e-4])
+    prior = (2.0, 1.0)
+    shape, rate = g._ibp_mass_posterior(omega, prior)
+    grid = np.linspace(1e-4, 40, 400001)
+    log_post = stats.gamma(prior[0], scale=1 / prior[1]).logpdf(grid) + np.sum(
+        stats.beta(grid[:, None] / 4, 1).logpdf(np.asarray(omega)[None]), axis=1)
+    w = np.exp(log_post - log_post.max())
+    w /= w.sum()
+    np.testing.assert_allclose(np.sum(w * grid), float(shape / rate), rtol=1e-4)
+
+
+@pytest.mark.parametrize("which", ["stickiness", "transition_concentration"])
+def test_hyper_mh_leaves_grid_conditional_invariant(which):
+    rng = np.random.default_rng(11)
+    num_feat = 3
+    gamma0, kappa0 = 1.2, 4.0
+    eta = rng.gamma(gamma0 + kappa0 * np.eye(num_feat), size=(2, num_feat, num_feat))
+    prior = (1.0, 0.2) if which == "stickiness" else (1.5, 1.0)
+
+    def log_target(x):
+        args = (eta, gamma0, x) if which == "stickiness" else (eta, x, kappa0)
+        return g._eta_log_density(jnp.asarray(args[0]), *args[1:])
+
+    grid = np.linspace(1e-3, 60.0 if which == "stickiness" else 15.0, 20001)
+    lt = np.asarray(jax.vmap(log_target)(jnp.asarray(grid)))
+    lt = lt + stats.gamma(prior[0], scale=1 / prior[1]).logpdf(grid)
+    cdf = np.cumsum(np.exp(lt - lt.max()))
+    cdf /= cdf[-1]
+    num = 20000
+    x0 = np.interp(rng.uniform(size=num), cdf, grid)  # exact draws (inverse CDF on the grid)
+    keys = jax.random.split(jax.random.PRNGKey(13), num)
+    step = jax.jit(jax.vmap(lambda k, x: g._mh_log_scale(k, x, log_target, prior, 0.5)))
+    x1, acc = step(keys, jnp.asarray(x0, jnp.float32))
+    x1, _ = step(jax.random.split(jax.random.PRNGKey(14), num), x1)
+    assert 0.2 < float(np.mean(acc)) < 0.98
+    edges = np.interp(np.linspace(0, 1, 21), cdf, grid)
+    edges[0], edges[-1] = -np.inf, np.inf
+    counts, _ = np.histogram(np.asarray(x1), edges)
+    assert stats.chisquare(counts).pvalue > P_FLOOR
+
+
+def test_transition_counts_respect_extent():
+    z = jnp.asarray([[0, 0, 1, 1, 2], [2, 1, 1, 0, 0]])
+    extent = jnp.asarray([[True] * 5, [True, True, True, False, False]])
+    n = np.asarray(g._transition_counts(z, extent, 3, jnp.float32))
+    assert n[0].sum() == 4 and n[0, 0, 0] == 1 and n[0, 0, 1] == 1 and n[0, 1, 2] == 1
+    assert n[1].sum() == 2 and n[1, 2, 1] == 1 and n[1, 1, 1] == 1
