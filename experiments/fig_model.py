@@ -50,7 +50,7 @@ def model_relations(emission: str = "ar"):
     config = BPHMMConfig(num_features=3, emission=emission)
     y = jnp.zeros((2, 6, 2))
     mask = jnp.ones((2, 6), dtype=bool)
-    return get_model_relations(bphmm_model, model_args=(y, mask, config))
+    return get_model_relations(bphmm_model, model_args=(y, mask), model_kwargs={"config": config})
 
 
 def _layers(dependencies: dict) -> dict:

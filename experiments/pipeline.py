@@ -68,11 +68,11 @@ STAGES = (
 
 SCALE_SETTINGS = {
     # num_frames per sequence, sweeps, chains, MC draws per state, logged epochs, horizon
-    "tiny": dict(num_sequences=2, num_frames=1800, num_features=8, num_warmup=15,
+    "tiny": dict(num_sequences=2, num_frames=6000, num_features=10, num_warmup=20,
                  num_samples=15, num_chains=2, mc_samples=20_000, truth_samples=20_000,
                  num_epochs=3000, horizon=3, num_beliefs=32),
-    "default": dict(num_sequences=4, num_frames=14000, num_features=20, num_warmup=150,
-                    num_samples=100, num_chains=2, mc_samples=10**6, truth_samples=200_000,
+    "default": dict(num_sequences=4, num_frames=14000, num_features=20, num_warmup=400,
+                    num_samples=200, num_chains=2, mc_samples=10**6, truth_samples=200_000,
                     num_epochs=40_000, horizon=8, num_beliefs=128),
     "paper": dict(num_sequences=4, num_frames=14000, num_features=30, num_warmup=1000,
                   num_samples=1000, num_chains=4, mc_samples=10**6, truth_samples=10**6,
@@ -103,6 +103,18 @@ def label_states(segmentation, truth, mask, num_learned, num_true):
     return labels
 
 
+def mean_dwell(segmentation, num_states) -> np.ndarray:
+    """Mean length (frames) of the runs of each state in z[N, T]; 0 for unused states."""
+    total = np.zeros(num_states)
+    runs = np.zeros(num_states)
+    for z in np.asarray(segmentation):
+        starts = np.flatnonzero(np.r_[True, z[1:] != z[:-1]])
+        lengths = np.diff(np.r_[starts, z.size])
+        np.add.at(total, z[starts], lengths)
+        np.add.at(runs, z[starts], 1)
+    return np.where(runs > 0, total / np.maximum(runs, 1), 0.0)
+
+
 def hamming_after_matching(segmentation, truth, mask) -> float:
     """Normalised Hamming distance after optimal one-to-one matching (unmatched = errors)."""
     from scipy.optimize import linear_sum_assignment
@@ -114,19 +126,26 @@ def hamming_after_matching(segmentation, truth, mask) -> float:
     return float(1.0 - overlap[rows, cols].sum() / seg.size)
 
 
-def load_labels(path: Path, num_learned: int, behaviours) -> np.ndarray:
-    """Read a {learned state: behaviour name} mapping written by a previous run (or by hand)."""
+def load_labels(path: Path, state_ids, behaviours) -> np.ndarray:
+    """Read a {learned state: behaviour name} mapping (written by a run, or edited by hand).
+
+    Returns the behaviour index of each of `state_ids` (the BP-HMM segmentation's state ids
+    that make up S_D), in that order; every one of them must be labelled.
+    """
     mapping = json.loads(Path(path).read_text())["labels"]
-    labels = np.full(num_learned, -1)
+    state_ids = [int(k) for k in state_ids]
+    labels = np.full(len(state_ids), -1)
     for key, name in mapping.items():
         state = int(key)
-        if not 0 <= state < num_learned:
-            raise ValueError(f"{path}: learned state {state} is not in 0..{num_learned - 1}")
+        if state not in state_ids:
+            raise ValueError(f"{path}: learned state {state} is not one of the persistent "
+                             f"states {state_ids}")
         if name not in behaviours:
             raise ValueError(f"{path}: state {state} labelled {name!r}, not one of {behaviours}")
-        labels[state] = behaviours.index(name)
+        labels[state_ids.index(state)] = behaviours.index(name)
     if np.any(labels < 0):
-        raise ValueError(f"{path}: no label for learned state(s) {np.flatnonzero(labels < 0)}")
+        missing = [state_ids[i] for i in np.flatnonzero(labels < 0)]
+        raise ValueError(f"{path}: no label for learned state(s) {missing}")
     return labels
 
 
@@ -194,24 +213,37 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
                     num_chains=s["num_chains"], progress_bar=True)
     segmentation = np.asarray(fit.segmentation)
-    K = int(fit.num_states)
+    K_all = int(fit.num_states)
     hamming = hamming_after_matching(segmentation, demos.behaviour, demos.mask)
-    _stage(f"BP-HMM: {K} states, Hamming {hamming:.4f}", t0)
+    # A POMDP state must persist across decisions: learned states whose runs are shorter than
+    # one decision epoch on average (transition poses between behaviours) are reported but
+    # left out of S_D; their frames are decoded into the persistent states.
+    dwell = mean_dwell(segmentation, K_all)
+    persistent = np.flatnonzero(dwell >= config.epoch_frames)
+    K = len(persistent)
+    _stage(f"BP-HMM: {K_all} states ({K} persistent), Hamming {hamming:.4f}", t0)
 
     nb = len(driving.BEHAVIOURS)
     if labels_path is not None:
-        labels = load_labels(labels_path, K, driving.BEHAVIOURS)
+        labels = load_labels(labels_path, persistent, driving.BEHAVIOURS)
         label_source = str(labels_path)
     else:
-        labels = label_states(segmentation, demos.behaviour, demos.mask, K, nb)
+        index = np.full(K_all, -1)
+        index[persistent] = np.arange(K)
+        in_s_d = demos.mask & (index[segmentation] >= 0)
+        labels = label_states(index[segmentation], demos.behaviour, in_s_d, K, nb)
         label_source = "hungarian"
         write_json(Path(out_dir) / "pipeline_labels.json", {
-            "comment": "learned state -> behaviour; edit and rerun with --labels this_file",
-            "labels": {str(k): driving.BEHAVIOURS[int(b)] for k, b in enumerate(labels)}})
+            "comment": "BP-HMM state (segmentation id) -> behaviour, for the persistent "
+                       "states; edit and rerun with --labels this_file",
+            "labels": {str(int(k)): driving.BEHAVIOURS[int(b)]
+                       for k, b in zip(persistent, labels)},
+            "transient_states": [int(k) for k in np.flatnonzero((dwell > 0)
+                                                                & (dwell < config.epoch_frames))]})
     one_to_one = K == nb and len(set(labels.tolist())) == nb
 
     params = fit.emission_params()
-    params = GaussianParams(np.asarray(params.mean), np.asarray(params.cov))
+    params = GaussianParams(np.asarray(params.mean)[persistent], np.asarray(params.cov)[persistent])
     obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
                              simultaneous="matrix")
     E_D = np.asarray(obs.probs, np.float64)
@@ -234,15 +266,16 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     H, Rmax = s["horizon"], float(np.max(np.abs(truth.R)))
     certified = pac.certified_epsilon(counts, H, Rmax, DELTA)
     problem1 = pac.plan_samples(counts, H, Rmax, DELTA, epsilon=1.0)
-    # Confidence set holding for all rows at once (Hoeffding + union over every entry).
-    half = pac.confidence_halfwidth(estimate.visits, DELTA, "hoeffding_model",
-                                    num_next_states=S, num_pairs=na * S)
+    # Confidence set holding for every entry of every visited row at once (exact binomial
+    # intervals + Bonferroni); unvisited rows are the whole simplex.
+    box = pac.transition_confidence_set(counts, DELTA)
+    T_lo, T_hi = box.lower, box.upper
+    # Planning needs a full model: unvisited rows are planned with a uniform row (reported as
+    # `unvisited_pairs`; the robust certificate gives them the whole simplex).
     T_hat = np.where(estimate.unvisited[..., None], 1.0 / S, estimate.T_hat)
-    T_lo = np.where(estimate.unvisited[..., None], 0.0, np.clip(T_hat - half[..., None], 0, 1))
-    T_hi = np.where(estimate.unvisited[..., None], 1.0, np.clip(T_hat + half[..., None], 0, 1))
     _stage("PAC report", t0)
 
-    # Learned model: rewards and start distribution through the labels (designer knowledge).
+    # Learned model (S_D = persistent states, indexed 0..K-1): rewards and start distribution through the labels (designer knowledge).
     d_l, lane_l, env_l = pac.split_index(np.arange(S), nl, ne)
     true_of_learned = pac.product_index(labels[d_l], lane_l, env_l, nl, ne)
     R_l = truth.R[true_of_learned]
@@ -270,12 +303,17 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
 
     report = {
         "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
-        "true_num_states": nb, "learned_num_states": K, "hamming": hamming,
+        "true_num_states": nb, "learned_num_states": K, "bphmm_num_states": K_all,
+        "transient_states": {str(int(k)): {"mean_dwell_frames": float(dwell[k]),
+                                           "frame_share": float(np.mean(segmentation[demos.mask] == k))}
+                             for k in np.flatnonzero((dwell > 0) & (dwell < config.epoch_frames))},
+        "hamming": hamming,
         "num_states_posterior": {str(k): float(v) for k, v in fit.num_states_posterior.items()},
         "labels": [driving.BEHAVIOURS[int(b)] for b in labels], "label_source": label_source,
         "one_to_one_labels": bool(one_to_one),
         "epoch_decode_accuracy": decode_accuracy,
         "num_epochs": s["num_epochs"], "unvisited_pairs": int(estimate.unvisited.sum()),
+        "unvisited_rows_planned_as": "uniform", "confidence_set": box.method + " + Bonferroni",
         "num_pairs": int(estimate.unvisited.size),
         "min_visits": int(estimate.visits.min()), "median_visits": float(np.median(estimate.visits)),
         "observation": {
@@ -307,7 +345,9 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         report["observation"]["max_abs_E_difference"] = float(np.max(np.abs(E_D - C_l)))
         report["observation"]["E_measured_inside_intervals"] = bool(
             np.all((C_l >= E_D_lo - 1e-12) & (C_l <= E_D_hi + 1e-12)))
-    extras = {"demos": demos, "segmentation": segmentation, "fit": fit, "labels": labels,
+    full_labels = np.full(K_all, -1)
+    full_labels[persistent] = labels
+    extras = {"demos": demos, "segmentation": segmentation, "fit": fit, "labels": full_labels,
               "counts": counts, "visits": estimate.visits}
     return report, extras
 
@@ -321,6 +361,7 @@ def plot_segmentation(demos, segmentation, labels, behaviours):
     N = demos.y.shape[0]
     fig, axes = plt.subplots(N, 1, figsize=(10, 1.0 * N + 0.8), squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
+        # Transient learned states (label -1) show as blank, like dropouts.
         learned_as_behaviour = np.where(demos.mask[i], labels[segmentation[i]], -1)
         rows = np.stack([demos.behaviour[i], learned_as_behaviour]).astype(float)
         rows[rows < 0] = np.nan
@@ -342,11 +383,13 @@ def mcmc_diagnostics(idata):
     import matplotlib.pyplot as plt
 
     names = [v for v in ("num_active_states", "log_joint", "lp") if v in idata.sample_stats]
-    summary = az.summary(idata, group="sample_stats", var_names=names, kind="diagnostics")
+    # arviz plots posterior variables: view the chain-level statistics as one.
+    stats_view = az.InferenceData(posterior=idata.sample_stats[names])
+    summary = az.summary(stats_view, var_names=names, kind="diagnostics")
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.6 * len(names)), squeeze=False)
-    az.plot_trace(idata, group="sample_stats", var_names=names, axes=axes, compact=True)
+    az.plot_trace(stats_view, var_names=names, axes=axes, compact=True)
     fig2, axes2 = plt.subplots(1, len(names), figsize=(5 * len(names), 3), squeeze=False)
-    az.plot_rank(idata, group="sample_stats", var_names=names, ax=axes2[0])
+    az.plot_rank(stats_view, var_names=names, ax=axes2[0])
     # One PNG: trace rows on top, rank plots below.
     combined = _stack_figures([fig, fig2])
     stats = {name: {col: float(summary.loc[name, col]) for col in summary.columns}
@@ -393,8 +436,14 @@ def plot_report(report):
            report["certified_epsilon_paper_theorem2"]]
     labels = ["measured loss\n(upper)", "robust\ncertificate", "simulation\nlemma (L1)",
               "Theorem 2\n(Hoeffding,\njoint)", "Theorem 2\n(paper bound,\nper entry)"]
-    ax.bar(range(len(eps)), np.maximum(np.asarray(eps, float), 1e-6),
-           color=["C0", "C1", "C3", "C4", "C5"])
+    eps = np.asarray(eps, float)
+    finite = np.isfinite(eps)
+    top = 10 * np.max(eps[finite], initial=1.0)
+    heights = np.where(finite, np.maximum(eps, 1e-6), top)
+    ax.bar(range(len(eps)), heights, color=["C0", "C1", "C3", "C4", "C5"],
+           hatch=[None if f else "//" for f in finite])
+    for i in np.flatnonzero(~finite):
+        ax.text(i, top, "inf\n(unvisited pairs)", ha="center", va="bottom", fontsize=7)
     ax.set_yscale("log")
     ax.set_xticks(range(len(eps)), labels, fontsize=7)
     ax.set_title(f"Loss and certified bounds at delta = {report['delta']}")
@@ -445,6 +494,8 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
                for i in range(seg.shape[0])]
     save_outputs(out_dir, "segmentation", {
         "num_states": report["learned_num_states"], "true_num_states": report["true_num_states"],
+        "bphmm_num_states": report["bphmm_num_states"],
+        "transient_states": report["transient_states"],
         "hamming": report["hamming"], "hamming_per_sequence": per_seq,
         "num_states_posterior": report["num_states_posterior"], "labels": report["labels"],
     }, plot_segmentation(demos, seg, extras["labels"], BEHAVIOURS))

@@ -491,3 +491,53 @@ def certified_epsilon(
         result.epsilon[b] = factor * worst
         result.statements[b] = BOUND_STATEMENTS[b]
     return result
+
+
+# ------------------------------------------------------------------- joint confidence set
+
+
+class TransitionConfidenceSet(NamedTuple):
+    """Entrywise bounds `lower <= T <= upper` `[A, S, S]` holding for every entry of every
+    visited row at once with probability >= delta; unvisited rows are `[0, 1]`."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    method: str
+    num_entries: int
+
+
+def transition_confidence_set(counts, delta, *, method="clopper-pearson"):
+    """Simultaneous confidence box for the whole transition model.
+
+    Bonferroni over every entry of every visited (s, a) row (A * S * S' entries at most), each
+    entry an exact Clopper-Pearson interval for `w(s'|s,a) ~ Binomial(w(s,a), T(s'|s,a))`
+    (`method="clopper-pearson"`, much tighter than Hoeffding near 0 and 1, where most entries of
+    a sparse transition model lie) or the Hoeffding half-width (`method="hoeffding"`, the same
+    statement as `confidence_halfwidth(..., "hoeffding_model")`).
+    """
+    from scipy import stats
+
+    counts = _check_counts(counts, "counts")
+    delta = float(_check_unit_interval(delta, "delta"))
+    if counts.ndim != 3 or counts.shape[1] != counts.shape[2]:
+        raise ValueError(f"counts must have shape [A, S, S], got {counts.shape}")
+    if method not in ("clopper-pearson", "hoeffding"):
+        raise ValueError(f"method must be 'clopper-pearson' or 'hoeffding', got {method!r}")
+    visits = counts.sum(axis=-1, keepdims=True).astype(np.float64)
+    visited = visits > 0
+    num_entries = int(visited.sum()) * counts.shape[-1]
+    tail = (1.0 - delta) / max(num_entries, 1) / 2.0
+    k = counts.astype(np.float64)
+    n = np.broadcast_to(visits, k.shape)
+    if method == "hoeffding":
+        half = np.sqrt(np.log(1.0 / tail) / (2.0 * np.where(n > 0, n, 1.0)))
+        p_hat = k / np.where(n > 0, n, 1.0)
+        lower, upper = np.clip(p_hat - half, 0.0, 1.0), np.clip(p_hat + half, 0.0, 1.0)
+    else:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lower = np.where(k > 0, stats.beta.ppf(tail, k, n - k + 1), 0.0)
+            upper = np.where(k < n, stats.beta.ppf(1.0 - tail, k + 1, n - k), 1.0)
+        lower, upper = np.nan_to_num(lower, nan=0.0), np.nan_to_num(upper, nan=1.0)
+    lower = np.where(visited, lower, 0.0)
+    upper = np.where(visited, upper, 1.0)
+    return TransitionConfidenceSet(lower, upper, method, num_entries)

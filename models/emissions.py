@@ -796,7 +796,11 @@ def _inv_wishart_logpdf(cov_chol: Array, dof: Array, scale: Array) -> Array:
     d = scale.shape[-1]
     scale_chol = jnp.linalg.cholesky(scale)
     # tr(scale cov^{-1}) = ||L_cov^{-1} C||_F^2 with scale = C C^T.
-    trace = jnp.sum(solve_triangular(cov_chol, scale_chol, lower=True) ** 2, axis=(-2, -1))
+    # Broadcast explicitly: batched solve_triangular warns on implicit broadcasting.
+    batch = jnp.broadcast_shapes(cov_chol.shape[:-2], scale_chol.shape[:-2])
+    scale_b = jnp.broadcast_to(scale_chol, batch + scale_chol.shape[-2:])
+    cov_b = jnp.broadcast_to(cov_chol, batch + cov_chol.shape[-2:])
+    trace = jnp.sum(solve_triangular(cov_b, scale_b, lower=True) ** 2, axis=(-2, -1))
     return (0.5 * dof * _logdet_chol(scale_chol) - 0.5 * dof * d * math.log(2.0)
             - multigammaln(0.5 * dof, d) - 0.5 * (dof + d + 1) * _logdet_chol(cov_chol)
             - 0.5 * trace)

@@ -296,3 +296,33 @@ def test_chernoff_experiment_tiny(tmp_path):
     assert set(out["coverage"]) >= {"paper", "hoeffding", "hoeffding_row"}
     assert (tmp_path / "chernoff_73777.png").exists()
     assert (tmp_path / "chernoff_73777.json").exists()
+
+
+def test_transition_confidence_set_joint_coverage_and_tightness():
+    from inference.pac import transition_confidence_set
+
+    rng = np.random.default_rng(0)
+    A, S, delta, reps = 2, 5, 0.9, 400
+    T = rng.dirichlet(np.full(S, 0.3), size=(A, S))
+    T[0, 0] = np.eye(S)[0]  # a deterministic row: entries exactly 0 and 1
+    visits = rng.integers(0, 200, size=(A, S))
+    visits[1, 2] = 0  # an unvisited row
+    covered = {"clopper-pearson": 0, "hoeffding": 0}
+    for _ in range(reps):
+        counts = np.stack([[rng.multinomial(visits[a, s], T[a, s]) for s in range(S)]
+                           for a in range(A)])
+        for method in covered:
+            box = transition_confidence_set(counts, delta, method=method)
+            covered[method] += bool(np.all((box.lower <= T) & (T <= box.upper)))
+    for method, hits in covered.items():
+        # Bonferroni is conservative: joint coverage must reach delta (binomial 4-sigma slack).
+        assert hits / reps >= delta - 4 * np.sqrt(delta * (1 - delta) / reps), method
+    cp = transition_confidence_set(counts, delta)
+    hf = transition_confidence_set(counts, delta, method="hoeffding")
+    assert np.all(cp.lower[1, 2] == 0) and np.all(cp.upper[1, 2] == 1)
+    visited = visits > 0
+    # Near 0 the exact interval is much narrower than Hoeffding's.
+    zero = (counts == 0) & visited[..., None]
+    assert np.all((cp.upper - cp.lower)[zero] < (hf.upper - hf.lower)[zero])
+    with pytest.raises(ValueError, match="delta"):
+        transition_confidence_set(counts, 1.5)

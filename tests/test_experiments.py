@@ -1,0 +1,120 @@
+"""The experiment layer: registry, runner, the model figures and the end-to-end pipeline (tiny)."""
+
+import importlib
+import json
+
+import numpy as np
+import pytest
+
+from experiments import pipeline, reproduce
+
+PAPER_FIGURES = {
+    "framework", "trajectories", "graphical_model", "segmentation", "mcmc_diagnostics",
+    "observation", "chernoff_73777", "theorem1", "theorem2", "policy_tree", "pipeline", "testbed",
+}
+
+
+def test_registry_covers_every_paper_figure():
+    outputs = set()
+    for name in reproduce.EXPERIMENTS:
+        module = importlib.import_module(f"experiments.{name}")
+        assert callable(module.run) and callable(module.main)
+        outputs.update(module.OUTPUTS)
+    assert PAPER_FIGURES <= outputs
+
+
+def test_runner_skips_what_is_up_to_date(tmp_path, capsys):
+    args = ["--scale", "tiny", "--out-dir", str(tmp_path), "--only", "chernoff_73777"]
+    reproduce.main(args)
+    first = json.loads((tmp_path / "chernoff_73777.json").read_text())
+    reproduce.main(args)
+    assert "up to date, skipped" in capsys.readouterr().out
+    reproduce.main(args + ["--force"])
+    assert "skipped" not in capsys.readouterr().out
+    # Same seed, same numbers.
+    assert json.loads((tmp_path / "chernoff_73777.json").read_text()) == first
+
+
+def test_model_figures(tmp_path):
+    from experiments import fig_model
+
+    fig_model.run(scale="tiny", out_dir=tmp_path)
+    framework = json.loads((tmp_path / "framework.json").read_text())
+    assert [s["function"] for s in framework["stages"]] == [
+        s["function"] for s in pipeline.STAGES]
+    graph = json.loads((tmp_path / "graphical_model.json").read_text())
+    assert {"features", "feature_weights", "transition_weights", "states"} <= set(graph["sites"])
+    # The states depend on the features and the transition weights, as in the paper's Fig. 3.
+    assert {"features", "transition_weights"} <= set(graph["dependencies"]["states"])
+    for name in ("framework", "graphical_model"):
+        assert (tmp_path / f"{name}.png").stat().st_size > 0
+
+
+def test_labels_file_round_trip_and_errors(tmp_path):
+    behaviours = ("a", "b", "c")
+    path = tmp_path / "labels.json"
+    path.write_text(json.dumps({"labels": {"0": "c", "1": "a"}}))
+    np.testing.assert_array_equal(pipeline.load_labels(path, [0, 1], behaviours), [2, 0])
+    np.testing.assert_array_equal(pipeline.load_labels(path, [1, 0], behaviours), [0, 2])
+    with pytest.raises(ValueError, match=r"no label for learned state\(s\) \[4\]"):
+        pipeline.load_labels(path, [0, 1, 4], behaviours)
+    with pytest.raises(ValueError, match="not one of the persistent states"):
+        pipeline.load_labels(path, [0], behaviours)
+    path.write_text(json.dumps({"labels": {"0": "zebra"}}))
+    with pytest.raises(ValueError, match="'zebra'"):
+        pipeline.load_labels(path, [0], behaviours)
+
+
+def test_mean_dwell():
+    z = np.array([[0, 0, 0, 1, 0, 0, 2, 2]])
+    np.testing.assert_allclose(pipeline.mean_dwell(z, 4), [2.5, 1.0, 2.0, 0.0])
+
+
+def test_hamming_after_matching():
+    truth = np.array([0, 0, 1, 1, 2, 2])
+    mask = np.ones(6, bool)
+    assert pipeline.hamming_after_matching(np.array([5, 5, 3, 3, 4, 4]), truth, mask) == 0.0
+    # Two learned labels for one behaviour: one of them cannot be matched and counts as error.
+    assert pipeline.hamming_after_matching(np.array([0, 1, 2, 2, 3, 3]), truth, mask) == \
+        pytest.approx(1 / 6)
+
+
+@pytest.fixture(scope="module")
+def tiny_pipeline(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline")
+    return pipeline.run(scale="tiny", seed=0, out_dir=out), out
+
+
+def test_pipeline_report_invariants(tiny_pipeline):
+    report, out = tiny_pipeline
+    for name in ("segmentation", "mcmc_diagnostics", "pipeline"):
+        assert (out / f"{name}.png").exists()
+        assert json.loads((out / f"{name}.json").read_text())
+    assert 0.0 <= report["hamming"] <= 1.0
+    assert report["learned_num_states"] >= 1
+    assert abs(sum(report["num_states_posterior"].values()) - 1) < 1e-9
+    # The point-based bounds bracket the optimum, which no policy can beat.
+    assert report["V_g_true_lower"] <= report["V_g_true_upper"] + 1e-9
+    assert report["V_f_true"] <= report["V_g_true_upper"] + 1e-9
+    assert 0.0 <= report["loss_lower"] <= report["loss_upper"]
+    assert report["robust_V_f_lower"] <= report["robust_V_f_upper"]
+    # The planned value on the learned model lies inside its own robust set.
+    assert report["robust_V_f_lower"] - 1e-6 <= report["V_f_learned_model"] \
+        <= report["robust_V_f_upper"] + 1e-6
+    assert report["optimistic_V_star_upper"] >= report["V_learned_model_upper"] - 1e-6
+    mcmc = json.loads((out / "mcmc_diagnostics.json").read_text())
+    assert mcmc["num_chains"] >= 2 and set(mcmc["rhat"]) >= {"num_active_states"}
+    labels = json.loads((out / "pipeline_labels.json").read_text())["labels"]
+    assert len(labels) == report["learned_num_states"]
+    assert report["learned_num_states"] + len(report["transient_states"]) == \
+        report["bphmm_num_states"]
+
+
+def test_pipeline_certificate_brackets_the_true_value(tiny_pipeline):
+    """The value of the planned policy on the true model lies inside the robust interval, and
+    the measured loss inside the certified loss bound (inference.robust; the guarantee itself
+    is tested on exact models in tests/test_robust.py)."""
+    report, _ = tiny_pipeline
+    assert report["robust_V_f_lower"] <= report["V_f_true"] <= report["robust_V_f_upper"]
+    assert report["V_f_true_inside_robust_bounds"]
+    assert report["loss_upper"] <= report["certified_loss_bound"]
