@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from experiments.common import FIGURES, check_scale, parse_args, save_outputs, use_agg_backend
 
 OUTPUTS = ("framework", "graphical_model")

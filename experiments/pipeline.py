@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +40,6 @@ import numpy as np
 from experiments.common import (
     FIGURES,
     check_scale,
-    parse_args,
     save_outputs,
     use_agg_backend,
     write_json,
@@ -103,27 +103,23 @@ def label_states(segmentation, truth, mask, num_learned, num_true):
     return labels
 
 
-def mean_dwell(segmentation, num_states) -> np.ndarray:
-    """Mean length (frames) of the runs of each state in z[N, T]; 0 for unused states."""
+def mean_dwell(segmentation, mask, num_states) -> np.ndarray:
+    """Mean run length of each state over the observed frames of z[N, T]; 0 for unused states.
+
+    Runs are counted on each sequence's observed frames only, so imputed values at dropouts
+    and padding never count, and a dropout inside a run does not split it.
+    """
     total = np.zeros(num_states)
     runs = np.zeros(num_states)
-    for z in np.asarray(segmentation):
+    for z_seq, m_seq in zip(np.asarray(segmentation), np.asarray(mask)):
+        z = z_seq[m_seq]
+        if z.size == 0:
+            continue
         starts = np.flatnonzero(np.r_[True, z[1:] != z[:-1]])
         lengths = np.diff(np.r_[starts, z.size])
         np.add.at(total, z[starts], lengths)
         np.add.at(runs, z[starts], 1)
     return np.where(runs > 0, total / np.maximum(runs, 1), 0.0)
-
-
-def hamming_after_matching(segmentation, truth, mask) -> float:
-    """Normalised Hamming distance after optimal one-to-one matching (unmatched = errors)."""
-    from scipy.optimize import linear_sum_assignment
-
-    seg, tru = segmentation[mask], truth[mask]
-    overlap = np.zeros((seg.max() + 1, tru.max() + 1))
-    np.add.at(overlap, (seg, tru), 1)
-    rows, cols = linear_sum_assignment(-overlap)
-    return float(1.0 - overlap[rows, cols].sum() / seg.size)
 
 
 def load_labels(path: Path, state_ids, behaviours) -> np.ndarray:
@@ -176,21 +172,21 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     return C
 
 
-def relabel_to_learned(T, R, b0, labels, num_lanes, num_env=2):
-    """Map a true-space model onto the learned product space (needs a one-to-one labelling)."""
+def true_transitions_on_learned_space(T, labels, num_lanes, num_env=2):
+    """T of the testbed re-indexed by the learned product space (one-to-one labelling)."""
     K = len(labels)
     d, lane, env = np.unravel_index(np.arange(K * num_lanes * num_env), (K, num_lanes, num_env))
     true_index = (labels[d] * num_lanes + lane) * num_env + env
-    return T[:, true_index][:, :, true_index], R[true_index], b0[true_index], true_index
+    return T[:, true_index][:, :, true_index]
 
 
 def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
                  out_dir: Path = FIGURES) -> dict:
-    """Run every stage; return (report, fit, demos, extras) for plotting."""
+    """Run every stage; return (report, extras), extras holding what the figures need."""
     import jax
 
     from inference import pac, planning, robust
-    from inference.gibbs import fit_bphmm
+    from inference.gibbs import fit_bphmm, normalised_hamming
     from inference.observation import observation_matrix
     from models import driving
     from models.bphmm import BPHMMConfig
@@ -214,11 +210,13 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                     num_chains=s["num_chains"], progress_bar=True)
     segmentation = np.asarray(fit.segmentation)
     K_all = int(fit.num_states)
-    hamming = hamming_after_matching(segmentation, demos.behaviour, demos.mask)
+    # Ids >= K_all can occur at masked frames only (imputed states never seen at a real frame).
+    num_ids = int(segmentation.max()) + 1
+    hamming = normalised_hamming(demos.behaviour, segmentation, demos.mask)
     # A POMDP state must persist across decisions: learned states whose runs are shorter than
     # one decision epoch on average (transition poses between behaviours) are reported but
     # left out of S_D; their frames are decoded into the persistent states.
-    dwell = mean_dwell(segmentation, K_all)
+    dwell = mean_dwell(segmentation, demos.mask, num_ids)
     persistent = np.flatnonzero(dwell >= config.epoch_frames)
     K = len(persistent)
     _stage(f"BP-HMM: {K_all} states ({K} persistent), Hamming {hamming:.4f}", t0)
@@ -228,10 +226,10 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         labels = load_labels(labels_path, persistent, driving.BEHAVIOURS)
         label_source = str(labels_path)
     else:
-        index = np.full(K_all, -1)
+        index = np.full(num_ids, -1)
         index[persistent] = np.arange(K)
         in_s_d = demos.mask & (index[segmentation] >= 0)
-        labels = label_states(index[segmentation], demos.behaviour, in_s_d, K, nb)
+        labels = label_states(np.maximum(index[segmentation], 0), demos.behaviour, in_s_d, K, nb)
         label_source = "hungarian"
         write_json(Path(out_dir) / "pipeline_labels.json", {
             "comment": "BP-HMM state (segmentation id) -> behaviour, for the persistent "
@@ -280,13 +278,12 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     true_of_learned = pac.product_index(labels[d_l], lane_l, env_l, nl, ne)
     R_l = truth.R[true_of_learned]
     b0_l = truth.b0[true_of_learned]
-    b0_l = b0_l / b0_l.sum()
+    b0_l = b0_l / b0_l.sum()  # renormalised when several learned states share a label
     E_full = product_observation(E_D, nl, ne)
     learned = POMDP(T=T_hat, E=E_full, R=R_l, b0=b0_l)
     plan = planning.optimal_policy(learned, H, "point_based", key=keys["plan"],
                                    num_beliefs=s["num_beliefs"])
-    graph = robust.PolicyGraph(np.asarray(plan.policy.root), tuple(plan.policy.actions),
-                               tuple(plan.policy.children[:-1]))
+    graph = robust.policy_graph_from_alpha_policy(plan.policy)
     _stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}) on the learned model", t0)
 
     # True model: testbed T, R, b0; observations = learned decoder on true frames.
@@ -330,22 +327,30 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "certified_loss_bound": v_star_upper - v_lower,
     }
     report["V_f_true_inside_robust_bounds"] = bool(v_lower - 1e-9 <= v_f <= v_upper + 1e-9)
+    # The robust interval is a guarantee only if the truth lies in both confidence sets.
+    report["certificate_premises_hold"] = False
     report["loss_within_certified_bound"] = bool(report["loss_upper"] <= report["certified_loss_bound"])
     if one_to_one:
-        T_true_l, _, _, _ = relabel_to_learned(truth.T, truth.R, truth.b0, labels, nl, ne)
+        T_true_l = true_transitions_on_learned_space(truth.T, labels, nl, ne)
         visited = ~estimate.unvisited
-        err = np.abs(estimate.T_hat - T_true_l)[visited]
+        err = np.append(np.abs(estimate.T_hat - T_true_l)[visited], 0.0)
         inside = (T_true_l >= T_lo - 1e-12) & (T_true_l <= T_hi + 1e-12)
         per_entry = pac.confidence_halfwidth(estimate.visits, DELTA, "hoeffding")
         report["max_abs_T_error"] = float(err.max())
         report["T_coverage_joint"] = bool(inside.all())
+        report["T_entries_outside_joint_set"] = int((~inside & visited[..., None]).sum())
+        # Decoding errors feed counts into transitions the true model forbids; the PAC bounds
+        # assume exactly observed states, so each such count can break the joint claim.
+        report["counted_impossible_transitions"] = int(counts[T_true_l == 0].sum())
         report["T_coverage_per_entry_hoeffding"] = float(
             np.mean((np.abs(estimate.T_hat - T_true_l) <= per_entry[..., None])[visited]))
         C_l = C[labels]  # rows in learned order
         report["observation"]["max_abs_E_difference"] = float(np.max(np.abs(E_D - C_l)))
         report["observation"]["E_measured_inside_intervals"] = bool(
             np.all((C_l >= E_D_lo - 1e-12) & (C_l <= E_D_hi + 1e-12)))
-    full_labels = np.full(K_all, -1)
+        report["certificate_premises_hold"] = bool(
+            report["T_coverage_joint"] and report["observation"]["E_measured_inside_intervals"])
+    full_labels = np.full(num_ids, -1)
     full_labels[persistent] = labels
     extras = {"demos": demos, "segmentation": segmentation, "fit": fit, "labels": full_labels,
               "counts": counts, "visits": estimate.visits}
@@ -385,7 +390,11 @@ def mcmc_diagnostics(idata):
     names = [v for v in ("num_active_states", "log_joint", "lp") if v in idata.sample_stats]
     # arviz plots posterior variables: view the chain-level statistics as one.
     stats_view = az.InferenceData(posterior=idata.sample_stats[names])
-    summary = az.summary(stats_view, var_names=names, kind="diagnostics")
+    with warnings.catch_warnings():
+        # A statistic constant within every chain (short runs) has an undefined R-hat: arviz
+        # warns and returns NaN, which the JSON keeps as "nan".
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = az.summary(stats_view, var_names=names, kind="diagnostics")
     fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.6 * len(names)), squeeze=False)
     az.plot_trace(stats_view, var_names=names, axes=axes, compact=True)
     fig2, axes2 = plt.subplots(1, len(names), figsize=(5 * len(names), 3), squeeze=False)
@@ -443,10 +452,13 @@ def plot_report(report):
     ax.bar(range(len(eps)), heights, color=["C0", "C1", "C3", "C4", "C5"],
            hatch=[None if f else "//" for f in finite])
     for i in np.flatnonzero(~finite):
-        ax.text(i, top, "inf\n(unvisited pairs)", ha="center", va="bottom", fontsize=7)
+        ax.text(i, top, "inf", ha="center", va="bottom", fontsize=7)
     ax.set_yscale("log")
+    ax.set_ylim(top=top * 3)
     ax.set_xticks(range(len(eps)), labels, fontsize=7)
-    ax.set_title(f"Loss and certified bounds at delta = {report['delta']}")
+    ax.set_title(f"Loss and certified bounds at delta = {report['delta']}\n"
+                 f"(hatched: infinite, {report['unvisited_pairs']} pairs never visited)",
+                 fontsize=9)
     ax = axes[2]
     E_l = np.asarray(report["observation"]["E_learned"])
     im = ax.imshow(E_l, vmin=0, vmax=1, cmap="viridis")
@@ -485,12 +497,13 @@ def print_table(report) -> None:
 def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         labels_path: Path | None = None) -> dict:
     use_agg_backend()
+    from inference.gibbs import normalised_hamming
     from models.driving import BEHAVIOURS
 
     report, extras = run_pipeline(scale=scale, seed=seed, labels_path=labels_path,
                                   out_dir=out_dir)
     demos, seg, fit = extras["demos"], extras["segmentation"], extras["fit"]
-    per_seq = [hamming_after_matching(seg[i], demos.behaviour[i], demos.mask[i])
+    per_seq = [normalised_hamming(demos.behaviour[i], seg[i], demos.mask[i])
                for i in range(seg.shape[0])]
     save_outputs(out_dir, "segmentation", {
         "num_states": report["learned_num_states"], "true_num_states": report["true_num_states"],

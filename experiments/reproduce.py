@@ -5,8 +5,7 @@
     python -m experiments.reproduce --only theorem_bounds --force
 
 An experiment is skipped when its outputs exist and a fingerprint of everything it depends on
-(the source of models/, inference/, experiments/common.py and its own module, the scale and the
-seed) matches the one recorded when it last ran; `--force` reruns it. Each experiment writes its
+(the source of models/, inference/ and experiments/, the scale and the seed) matches the one recorded when it last ran; `--force` reruns it. Each experiment writes its
 outputs atomically, so an interrupted run leaves either the old or the new files, and rerunning
 picks up where it stopped.
 """
@@ -42,7 +41,8 @@ MANIFEST = ".reproduce-manifest.json"
 def fingerprint(module_name: str, scale: str, seed: int) -> str:
     digest = hashlib.sha256(f"{module_name}|{scale}|{seed}".encode())
     sources = sorted((ROOT / "models").rglob("*.py")) + sorted((ROOT / "inference").rglob("*.py"))
-    sources += [ROOT / "experiments" / "common.py", ROOT / "experiments" / f"{module_name}.py"]
+    # Experiments import one another (fig_model draws pipeline.STAGES): hash them all.
+    sources += sorted((ROOT / "experiments").glob("*.py"))
     for path in sources:
         digest.update(path.relative_to(ROOT).as_posix().encode())
         digest.update(path.read_bytes())

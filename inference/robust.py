@@ -61,6 +61,15 @@ def policy_graph_from_tree(acts) -> PolicyGraph:
     return PolicyGraph(np.arange(num_obs), actions, successors)
 
 
+def policy_graph_from_alpha_policy(policy) -> PolicyGraph:
+    """`inference.planning.AlphaPolicy` (observe-first) -> PolicyGraph (same plan, same nodes)."""
+    if policy.convention != "observe_first":
+        raise ValueError("policy graphs here follow the observe-first convention, got "
+                         f"{policy.convention!r}")
+    return PolicyGraph(np.asarray(policy.root), tuple(np.asarray(a) for a in policy.actions),
+                       tuple(np.asarray(c) for c in policy.children[:-1]))
+
+
 def _validate_graph(graph: PolicyGraph, num_actions: int, num_obs: int) -> None:
     if graph.horizon < 1:
         raise ValueError("policy graph has horizon 0")
@@ -116,7 +125,7 @@ def robust_policy_value(graph: PolicyGraph, T_lo, T_hi, E_lo, E_hi, R, b0, *, ma
     b0: [S]. Returns a float. With T_lo == T_hi == T and E_lo == E_hi == E it is the exact value.
     """
     T_lo, T_hi, E_lo, E_hi, R, b0 = (jnp.asarray(x) for x in (T_lo, T_hi, E_lo, E_hi, R, b0))
-    num_actions, num_states, _ = T_lo.shape
+    num_actions = T_lo.shape[0]
     num_obs = E_lo.shape[1]
     _validate_graph(graph, num_actions, num_obs)
     for name, lo, hi in (("T", T_lo, T_hi), ("E", E_lo, E_hi)):

@@ -65,18 +65,14 @@ def test_labels_file_round_trip_and_errors(tmp_path):
         pipeline.load_labels(path, [0], behaviours)
 
 
-def test_mean_dwell():
+def test_mean_dwell_counts_observed_frames_only():
     z = np.array([[0, 0, 0, 1, 0, 0, 2, 2]])
-    np.testing.assert_allclose(pipeline.mean_dwell(z, 4), [2.5, 1.0, 2.0, 0.0])
-
-
-def test_hamming_after_matching():
-    truth = np.array([0, 0, 1, 1, 2, 2])
-    mask = np.ones(6, bool)
-    assert pipeline.hamming_after_matching(np.array([5, 5, 3, 3, 4, 4]), truth, mask) == 0.0
-    # Two learned labels for one behaviour: one of them cannot be matched and counts as error.
-    assert pipeline.hamming_after_matching(np.array([0, 1, 2, 2, 3, 3]), truth, mask) == \
-        pytest.approx(1 / 6)
+    mask = np.ones_like(z, bool)
+    np.testing.assert_allclose(pipeline.mean_dwell(z, mask, 4), [2.5, 1.0, 2.0, 0.0])
+    # A dropout imputed as state 3 neither counts nor splits the run of 0s around it.
+    z = np.array([[0, 0, 3, 0, 2, 2, 5, 5]])
+    mask = np.array([[1, 1, 0, 1, 1, 1, 0, 0]], bool)
+    np.testing.assert_allclose(pipeline.mean_dwell(z, mask, 6), [3.0, 0, 2.0, 0, 0, 0])
 
 
 @pytest.fixture(scope="module")
@@ -111,10 +107,13 @@ def test_pipeline_report_invariants(tiny_pipeline):
 
 
 def test_pipeline_certificate_brackets_the_true_value(tiny_pipeline):
-    """The value of the planned policy on the true model lies inside the robust interval, and
-    the measured loss inside the certified loss bound (inference.robust; the guarantee itself
-    is tested on exact models in tests/test_robust.py)."""
+    """When the truth lies in both confidence sets the robust interval must contain the value
+    of the planned policy on the true model (inference.robust; exact-model checks of the same
+    guarantee are in tests/test_robust.py). The report must say whether the premises hold."""
     report, _ = tiny_pipeline
-    assert report["robust_V_f_lower"] <= report["V_f_true"] <= report["robust_V_f_upper"]
-    assert report["V_f_true_inside_robust_bounds"]
-    assert report["loss_upper"] <= report["certified_loss_bound"]
+    premises = report["one_to_one_labels"] and report.get("T_coverage_joint", False) and \
+        report["observation"].get("E_measured_inside_intervals", False)
+    assert report["certificate_premises_hold"] == premises
+    if premises:
+        assert report["V_f_true_inside_robust_bounds"]
+        assert report["loss_upper"] <= report["certified_loss_bound"]

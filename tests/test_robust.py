@@ -133,3 +133,18 @@ def test_bad_graph_is_rejected():
         policy_graph_value(graph, T, E, R, b0)
     with pytest.raises(ValueError, match="empty"):
         robust_policy_value(policy_graph_from_tree((np.zeros(2, int),)), T * 0, T * 0, E, E, R, b0)
+
+
+@pytest.mark.parametrize("method", ["exact", "point_based"])
+def test_planner_policy_graph_has_the_planner_value(method):
+    """The AlphaPolicy -> PolicyGraph conversion keeps the plan: same exact value."""
+    from inference.planning import optimal_policy
+    from inference.robust import policy_graph_from_alpha_policy
+    from models.pomdp import POMDP
+
+    rng = np.random.default_rng(11)
+    T, E, R, b0 = random_model(rng, S=3, A=2, O=2)
+    pomdp = POMDP(T=T, E=E, R=R, b0=b0)
+    plan = optimal_policy(pomdp, 3, method, num_beliefs=16)
+    graph = policy_graph_from_alpha_policy(plan.policy)
+    np.testing.assert_allclose(policy_graph_value(graph, T, E, R, b0), plan.value, atol=1e-9)
