@@ -181,7 +181,7 @@ def true_transitions_on_learned_space(T, labels, num_lanes, num_env=2):
 
 
 def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
-                 out_dir: Path = FIGURES) -> dict:
+                 out_dir: Path = FIGURES) -> tuple[dict, dict]:
     """Run every stage; return (report, extras), extras holding what the figures need."""
     import jax
 
@@ -219,6 +219,9 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     dwell = mean_dwell(segmentation, demos.mask, num_ids)
     persistent = np.flatnonzero(dwell >= config.epoch_frames)
     K = len(persistent)
+    if K == 0:
+        raise RuntimeError(f"no learned state persists for one decision epoch (mean runs "
+                           f"{np.round(dwell, 1).tolist()} frames); run the sampler longer")
     _stage(f"BP-HMM: {K_all} states ({K} persistent), Hamming {hamming:.4f}", t0)
 
     nb = len(driving.BEHAVIOURS)
@@ -273,7 +276,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     T_hat = np.where(estimate.unvisited[..., None], 1.0 / S, estimate.T_hat)
     _stage("PAC report", t0)
 
-    # Learned model (S_D = persistent states, indexed 0..K-1): rewards and start distribution through the labels (designer knowledge).
+    # Learned model (S_D = persistent states, indexed 0..K-1): rewards and start distribution
+    # through the labels (designer knowledge).
     d_l, lane_l, env_l = pac.split_index(np.arange(S), nl, ne)
     true_of_learned = pac.product_index(labels[d_l], lane_l, env_l, nl, ne)
     R_l = truth.R[true_of_learned]
