@@ -41,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from models.pomdp import product_state_index, product_state_split
+
 __all__ = [
     "BOUNDS",
     "BOUND_STATEMENTS",
@@ -184,19 +186,10 @@ def _check_counts(counts, name):
     return arr.astype(np.int64)
 
 
-def product_index(human, lane, env, num_lanes, num_env):
-    """Flat state index on S_D x S_R x S_E: `s = (human * num_lanes + lane) * num_env + env`.
-
-    Works on ints or integer arrays (broadcast), NumPy or JAX. Same order as models/driving.py.
-    """
-    return (human * num_lanes + lane) * num_env + env
-
-
-def split_index(state, num_lanes, num_env):
-    """Inverse of `product_index`: `state -> (human, lane, env)`."""
-    env = state % num_env
-    rest = state // num_env
-    return rest // num_lanes, rest % num_lanes, env
+# The product-space index lives with the POMDP container (one definition for the testbed,
+# the PAC module and the planner): s = (human * num_lanes + lane) * num_env + env.
+product_index = product_state_index
+split_index = product_state_split
 
 
 @jax.jit

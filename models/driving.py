@@ -47,6 +47,8 @@ import jax
 import numpy as np
 import scipy.signal
 
+from models.pomdp import product_state_index, product_state_split
+
 BEHAVIOURS = ("straight", "turn_left", "turn_right", "phone", "console", "mirror")
 ACTIONS = ("none", "advice", "warning")
 MARKERS = ("left_hand", "right_hand", "wheel")
@@ -226,14 +228,12 @@ class DecisionModel(NamedTuple):
 
 def state_index(behaviour, lane, front, config: TestbedConfig = DEFAULT_CONFIG):
     """Product index s = (behaviour * num_lanes + lane) * 2 + front (works on arrays)."""
-    return (behaviour * config.num_lanes + lane) * 2 + front
+    return product_state_index(behaviour, lane, front, config.num_lanes, 2)
 
 
 def split_state(s, config: TestbedConfig = DEFAULT_CONFIG):
     """Inverse of `state_index`: s -> (behaviour, lane, front)."""
-    front = s % 2
-    rest = s // 2
-    return rest // config.num_lanes, rest % config.num_lanes, front
+    return product_state_split(s, config.num_lanes, 2)
 
 
 def state_names(config: TestbedConfig = DEFAULT_CONFIG) -> tuple:
