@@ -399,34 +399,18 @@ def mcmc_diagnostics(idata):
         # warns and returns NaN, which the JSON keeps as "nan".
         warnings.simplefilter("ignore", RuntimeWarning)
         summary = az.summary(stats_view, var_names=names, kind="diagnostics")
-    fig, axes = plt.subplots(len(names), 2, figsize=(10, 2.6 * len(names)), squeeze=False)
-    az.plot_trace(stats_view, var_names=names, axes=axes, compact=True)
-    fig2, axes2 = plt.subplots(1, len(names), figsize=(5 * len(names), 3), squeeze=False)
-    az.plot_rank(stats_view, var_names=names, ax=axes2[0])
-    # One PNG: trace rows on top, rank plots below.
-    combined = _stack_figures([fig, fig2])
+    # One figure: a trace row per statistic, then their rank plots in the last row.
+    cols = max(2, len(names))
+    fig, axes = plt.subplots(len(names) + 1, cols, figsize=(5 * cols, 2.6 * (len(names) + 1)),
+                             squeeze=False)
+    az.plot_trace(stats_view, var_names=names, axes=axes[:-1, :2], compact=True)
+    az.plot_rank(stats_view, var_names=names, ax=axes[-1, :len(names)])
+    for ax in list(axes[:-1, 2:].ravel()) + list(axes[-1, len(names):]):
+        ax.set_axis_off()
+    fig.tight_layout()
     stats = {name: {col: float(summary.loc[name, col]) for col in summary.columns}
              for name in names}
-    return combined, stats
-
-
-def _stack_figures(figs):
-    import matplotlib.pyplot as plt
-
-    images = []
-    for f in figs:
-        f.canvas.draw()
-        images.append(np.asarray(f.canvas.buffer_rgba()))
-        plt.close(f)
-    width = max(im.shape[1] for im in images)
-    padded = [np.pad(im, ((0, 0), (0, width - im.shape[1]), (0, 0)), constant_values=255)
-              for im in images]
-    stacked = np.concatenate(padded, axis=0)
-    fig = plt.figure(figsize=(stacked.shape[1] / 100, stacked.shape[0] / 100))
-    ax = fig.add_axes([0, 0, 1, 1])
-    ax.imshow(stacked)
-    ax.set_axis_off()
-    return fig
+    return fig, stats
 
 
 def plot_report(report):
