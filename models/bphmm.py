@@ -55,12 +55,16 @@ __all__ = [
     "FeatureMarkovChain",
     "GaussianEmissions",
     "InverseWishart",
+    "MOVES",
     "bphmm_model",
+    "data_variance",
     "emission_sites",
     "extent_mask",
 ]
 
 _EMISSIONS = ("gaussian", "ar")
+MOVES = ("features", "births", "split_merge", "hyper")
+_PRIOR_COV_FROM = ("auto", "fixed", "data", "first_differences")
 
 
 @dataclass(frozen=True)
@@ -78,21 +82,33 @@ class BPHMMConfig:
         its Gamma hyperprior (used only when resampled).
       prior_kappa, prior_dof, prior_cov_scale: NIW/MNIW prior on the emissions
         (``models.emissions.default_niw/default_mniw``; ``prior_dof=None`` means D + 2,
-        E[cov] = prior_cov_scale * I). prior_col_precision: MNIW column precision.
-    Sampler:
-      init_num_features: features switched on at the data-driven start: 1 = one feature fitted
-        to all the data (the birth moves then add states; they do not create duplicates,
-        which would not raise the likelihood); n > 1 = n features fitted to random windows of
-        birth_window frames (duplicates then merge only slowly). None (default): 1 for
-        Gaussian emissions, num_features // 2 for VAR (short-window VAR births are accepted
-        too rarely in 9-D to split one global feature; measured in benchmarks/bench_bphmm.py).
-      num_birth_proposals: data-driven birth/death proposals per sweep.
-      birth_window: length (frames) of the data window a proposal is fitted to.
-      birth_sharpness: the birth proposal is the conjugate posterior given the window's
-        statistics multiplied by this weight (> 0): a proposal concentrated near the window's
-        own fit, so short windows are not swamped by the broad prior. Any weight gives a
-        valid MH move (the ratio uses the proposal's own density).
-      hyper_step_size: random-walk step (log scale) of the hyperparameter MH updates.
+        E[cov] = prior_cov_scale * C). prior_col_precision: MNIW column precision.
+      prior_cov_from: where C comes from (:meth:`emission_prior`): "fixed" (C = I), "data"
+        (per-dimension variance of the observed frames), "first_differences" (variance of
+        frame-to-frame differences) or "auto" (default: "data" for Gaussian emissions,
+        "first_differences" for VAR). Any choice but "fixed" needs the data, so draws from
+        the prior (``y=None``) need "fixed".
+    Sampler (``inference.sweep`` documents each move):
+      moves: the optional moves of a sweep, any subset of ``MOVES`` = ("features", "births",
+        "split_merge", "hyper"), for ablations; FFBS and the conjugate draws always run.
+      init_num_features: features switched on for every sequence at the start, each fitted
+        to a random window of ``birth_window`` frames. None (default): a number drawn per
+        chain, uniform on 1..max(1, num_features // 2), so chains start over-dispersed (one
+        coarse feature in some chains, many fine ones in others) and R-hat can detect chains
+        that have not forgotten their start.
+      num_birth_proposals: birth/death proposals per sequence per sweep.
+      birth_window: the longest data window a birth proposal is fitted to; each proposal's
+        window length is log-uniform on [min(10, birth_window), birth_window].
+      birth_sharpness: the data-driven birth proposal is the conjugate posterior given the
+        window's statistics multiplied by this weight (> 0). Any weight gives a valid move.
+      birth_prior_weight: weight of the prior in the birth proposal mixture (0 < w < 1), which
+        keeps the death ratio away from zero (Fox et al. 2014).
+      num_split_merge: split-merge tries per sweep (Hughes et al. 2012).
+      split_merge_launch_iters: anchored 2-means iterations that seed the split proposal.
+      split_merge_anchor_window: half-width (frames) of the neighbourhood of each anchor that
+        the split proposal's first plug-in emissions are fitted to.
+      num_hyper_steps: MH steps per sweep on each of stickiness and transition concentration.
+      hyper_step_size: random-walk step (log scale) of those MH steps.
     """
 
     num_features: int = 20
@@ -112,24 +128,40 @@ class BPHMMConfig:
     prior_kappa: float = 0.1
     prior_dof: float | None = None
     prior_cov_scale: float = 1.0
+    prior_cov_from: str = "auto"
     prior_col_precision: float = 10.0
+    moves: tuple = ("features", "births", "split_merge", "hyper")
     init_num_features: int | None = None
     num_birth_proposals: int = 1
-    birth_window: int = 20
-    birth_sharpness: float = 3.0
-    hyper_step_size: float = 0.3
+    birth_window: int = 200
+    birth_sharpness: float = 1.0
+    birth_prior_weight: float = 0.1
+    num_split_merge: int = 2
+    split_merge_launch_iters: int = 2
+    split_merge_anchor_window: int = 5
+    num_hyper_steps: int = 10
+    hyper_step_size: float = 0.5
 
     def __post_init__(self):
         def fail(name, msg):
             raise ValueError(f"BPHMMConfig.{name} {msg}, got {getattr(self, name)!r}")
 
-        for name in ("num_features", "ar_order", "birth_window"):
+        for name in ("num_features", "ar_order", "birth_window", "split_merge_launch_iters"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 fail(name, "must be an integer >= 1")
-        if isinstance(self.num_birth_proposals, bool) or not isinstance(
-                self.num_birth_proposals, int) or self.num_birth_proposals < 0:
-            fail("num_birth_proposals", "must be an integer >= 0")
+        for name in ("num_birth_proposals", "num_split_merge", "num_hyper_steps",
+                     "split_merge_anchor_window"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                fail(name, "must be an integer >= 0")
+        if not isinstance(self.moves, tuple) or not set(self.moves) <= set(MOVES):
+            fail("moves", f"must be a tuple of moves from {MOVES}")
+        if not (isinstance(self.birth_prior_weight, (int, float))
+                and 0.0 < self.birth_prior_weight < 1.0):
+            fail("birth_prior_weight", "must be a number in (0, 1)")
+        if self.prior_cov_from not in _PRIOR_COV_FROM:
+            fail("prior_cov_from", f"must be one of {_PRIOR_COV_FROM}")
         if self.emission not in _EMISSIONS:
             fail("emission", f"must be one of {_EMISSIONS}")
         for name in ("ibp_mass", "transition_concentration", "stickiness", "prior_kappa",
@@ -161,25 +193,60 @@ class BPHMMConfig:
         return dataclasses.replace(self, **changes)
 
     @property
-    def initial_features(self) -> int:
-        """Resolved ``init_num_features`` (see the class docstring)."""
-        if self.init_num_features is not None:
-            return self.init_num_features
-        return 1 if self.emission == "gaussian" else max(1, self.num_features // 2)
-
-    @property
     def state_dtype(self):
         """Compact integer dtype used to store the state sequences (int8 when L <= 127)."""
         return jnp.int8 if self.num_features <= 127 else jnp.int16
 
-    def emission_prior(self, dim: int, dtype=None):
-        """The shared (unbatched) NIW or MNIW prior of the emission parameters."""
+    @property
+    def prior_cov_source(self) -> str:
+        """Resolved ``prior_cov_from``: "fixed", "data" or "first_differences"."""
+        if self.prior_cov_from != "auto":
+            return self.prior_cov_from
+        return "data" if self.emission == "gaussian" else "first_differences"
+
+    def emission_prior(self, dim: int, dtype=None, y=None, mask=None):
+        """The shared (unbatched) NIW or MNIW prior of the emission parameters.
+
+        ``E[cov] = prior_cov_scale * C`` with ``C = I`` ("fixed") or, from the observed frames
+        of ``y[N, T, D]`` (``mask[N, T]``), the per-dimension variance of the frames ("data")
+        or of their first differences ("first_differences", the scale of a VAR's innovations
+        on smooth data; Fox et al. 2014 set the prior from first differences).
+        """
+        source = self.prior_cov_source
+        if source == "fixed":
+            cov_scale, scale = self.prior_cov_scale, None
+        else:
+            if y is None:
+                raise ValueError(
+                    f"BPHMMConfig.prior_cov_from = {self.prior_cov_from!r} sets the emission "
+                    f"prior from the data, so it needs y; use prior_cov_from='fixed' for "
+                    f"draws from the prior")
+            dof = dim + 2.0 if self.prior_dof is None else self.prior_dof
+            variance = data_variance(y, mask, differences=source == "first_differences")
+            scale = (dof - dim - 1) * self.prior_cov_scale * jnp.diag(variance)
+            cov_scale = 1.0
         if self.emission == "gaussian":
             return em.default_niw(dim, kappa=self.prior_kappa, dof=self.prior_dof,
-                                  cov_scale=self.prior_cov_scale, dtype=dtype)
+                                  cov_scale=cov_scale, scale=scale, dtype=dtype)
         return em.default_mniw(dim, self.ar_order, bias=self.ar_bias,
                                col_precision=self.prior_col_precision, dof=self.prior_dof,
-                               cov_scale=self.prior_cov_scale, dtype=dtype)
+                               cov_scale=cov_scale, scale=scale, dtype=dtype)
+
+
+def data_variance(y, mask=None, *, differences=False):
+    """[D] variance of the observed frames of y[N, T, D] (or of the differences of consecutive
+    observed frames), floored at 1e-6 of its mean so a constant dimension stays proper."""
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
+    y = jnp.where(mask[..., None], y, 0.0)
+    if differences:
+        y, mask = y[:, 1:] - y[:, :-1], mask[:, 1:] & mask[:, :-1]
+        y = jnp.where(mask[..., None], y, 0.0)
+    w = mask[..., None].astype(y.dtype)
+    n = jnp.maximum(jnp.sum(w, (0, 1)), 1.0)
+    mean = jnp.sum(w * y, (0, 1)) / n
+    var = jnp.sum(w * (y - mean) ** 2, (0, 1)) / n
+    return jnp.maximum(var, 1e-6 * jnp.mean(var) + jnp.finfo(y.dtype).tiny)
 
 
 def emission_sites(config: BPHMMConfig) -> tuple[str, str]:
@@ -430,7 +497,7 @@ def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
         dist.Gamma(jnp.broadcast_to(shape, (num_sequences, num_features, num_features)), 1.0)
         .to_event(3))
 
-    prior = config.emission_prior(dim, dtype)
+    prior = config.emission_prior(dim, dtype, y, mask)
     cov_site = numpyro.sample(
         "emission_cov",
         InverseWishart(jnp.broadcast_to(prior.dof, (num_features,)),

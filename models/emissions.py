@@ -76,8 +76,10 @@ __all__ = [
     "gaussian_stats",
     "inv_wishart_log_prob",
     "lagged_design",
+    "mniw_log_marginal",
     "mniw_log_prob",
     "mniw_posterior",
+    "niw_log_marginal",
     "niw_log_prob",
     "niw_posterior",
     "sample_inv_wishart",
@@ -860,3 +862,66 @@ def mniw_log_prob(params: ARParams, mniw: MNIW) -> Array:
         raise ValueError(f"params do not match the prior's D = {d}, P = {p}: coef "
                          f"{params.coef.shape}, cov {params.cov.shape}")
     return _mniw_log_prob(params, mniw)
+
+
+# --------------------------------------------------------------------------------------------
+# Marginal likelihoods and plug-in parameters (collapsed moves of the sampler)
+
+
+@jax.jit
+def _niw_log_marginal(prior: NIW, post: NIW) -> Array:
+    """``log p(frames)`` with ``(mean, cov)`` integrated out, from the prior and the posterior."""
+    d = prior.loc.shape[-1]
+    n = post.dof - prior.dof
+    return (-0.5 * n * d * math.log(math.pi)
+            + multigammaln(0.5 * post.dof, d) - multigammaln(0.5 * prior.dof, d)
+            + 0.5 * prior.dof * _logdet_chol(jnp.linalg.cholesky(prior.scale))
+            - 0.5 * post.dof * _logdet_chol(jnp.linalg.cholesky(post.scale))
+            + 0.5 * d * (jnp.log(prior.kappa) - jnp.log(post.kappa)))
+
+
+@jax.jit
+def _mniw_log_marginal(prior: MNIW, post: MNIW) -> Array:
+    """``log p(frames | lags)`` with ``(coef, cov)`` integrated out (prior and posterior)."""
+    d = prior.loc.shape[-2]
+    n = post.dof - prior.dof
+    return (-0.5 * n * d * math.log(math.pi)
+            + multigammaln(0.5 * post.dof, d) - multigammaln(0.5 * prior.dof, d)
+            + 0.5 * prior.dof * _logdet_chol(jnp.linalg.cholesky(prior.scale))
+            - 0.5 * post.dof * _logdet_chol(jnp.linalg.cholesky(post.scale))
+            + 0.5 * d * (_logdet_chol(jnp.linalg.cholesky(prior.col_precision))
+                         - _logdet_chol(jnp.linalg.cholesky(post.col_precision))))
+
+
+def niw_log_marginal(prior: NIW, stats: GaussianStats) -> Array:
+    """Log marginal likelihood of each state's frames under the NIW prior -> ``[K]``.
+
+    ``log p(Y) = -nD/2 log(pi) + log Gamma_D(dof_n / 2) - log Gamma_D(dof / 2)
+    + dof/2 log|scale| - dof_n/2 log|scale_n| + D/2 (log kappa - log kappa_n)`` (Murphy 2007).
+    """
+    prior = validate_niw(prior, "prior")
+    return _niw_log_marginal(prior, niw_posterior(prior, stats))
+
+
+def mniw_log_marginal(prior: MNIW, stats: ARStats) -> Array:
+    """Log marginal likelihood of each state's usable frames under the MNIW prior -> ``[K]``.
+
+    As :func:`niw_log_marginal` with ``D/2 (log|K| - log|K_n|)`` for the kappa term.
+    """
+    prior = validate_mniw(prior, "prior")
+    return _mniw_log_marginal(prior, mniw_posterior(prior, stats))
+
+
+@jax.jit
+def _niw_point(post: NIW) -> GaussianParams:
+    """Plug-in parameters of an NIW: the mean ``loc`` and the covariance ``scale / (dof + D + 1)``
+    (the mode of the inverse-Wishart, finite for every ``dof``)."""
+    d = post.loc.shape[-1]
+    return GaussianParams(post.loc, post.scale / (post.dof + d + 1)[..., None, None])
+
+
+@jax.jit
+def _mniw_point(post: MNIW) -> ARParams:
+    """Plug-in parameters of an MNIW: coefficients ``loc`` and the inverse-Wishart mode."""
+    d = post.loc.shape[-2]
+    return ARParams(post.loc, post.scale / (post.dof + d + 1)[..., None, None])

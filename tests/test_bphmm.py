@@ -18,7 +18,8 @@ from models.bphmm import BPHMMConfig, FeatureMarkovChain, InverseWishart, bphmm_
     ("ibp_mass", -1.0), ("transition_concentration", 0), ("stickiness", -2.0),
     ("ibp_concentration", 2.0), ("ar_order", 0), ("prior_kappa", 0.0),
     ("stickiness_prior", (1.0, 0.0)), ("num_birth_proposals", -1),
-    ("prior_cov_scale", float("nan")),
+    ("prior_cov_scale", float("nan")), ("prior_cov_from", "median"), ("moves", ("births", "x")),
+    ("birth_prior_weight", 1.0), ("num_split_merge", -1),
 ])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=f"BPHMMConfig.{field}"):
@@ -28,8 +29,10 @@ def test_config_rejects_bad_values(field, value):
 def test_config_defaults_and_replace():
     cfg = BPHMMConfig()
     assert cfg.num_features == 20 and cfg.emission == "gaussian" and cfg.ibp_concentration == 1
-    ar = cfg.replace(emission="ar", ar_order=2)
+    ar = cfg.replace(emission="ar", ar_order=2, prior_cov_from="fixed")
     assert ar.emission_prior(3).loc.shape == (3, 6)
+    assert cfg.prior_cov_source == "data" and ar.replace(prior_cov_from="auto").prior_cov_source \
+        == "first_differences"
     with pytest.raises(ValueError, match="num_features"):
         cfg.replace(num_features=-3)
 
@@ -79,6 +82,7 @@ def test_inverse_wishart_matches_emissions():
 
 
 def prior_draws(config, num, num_seq=4, num_frames=30, dim=2, seed=0):
+    config = config.replace(prior_cov_from="fixed")
     return Predictive(bphmm_model, num_samples=num)(
         jax.random.PRNGKey(seed), config=config, num_sequences=num_seq, num_frames=num_frames,
         dim=dim)
@@ -152,3 +156,25 @@ def test_prior_predictive_ar_residuals_and_density():
 def test_model_requires_sizes_without_data():
     with pytest.raises(ValueError, match="num_sequences"):
         Predictive(bphmm_model, num_samples=1)(jax.random.PRNGKey(0), config=BPHMMConfig())
+
+
+def test_emission_prior_from_the_data():
+    """E[cov] = prior_cov_scale * diag(variance) of the frames or of their differences, over
+    observed frames only; a prior draw cannot use a data-driven prior."""
+    rng = np.random.default_rng(0)
+    y = np.cumsum(rng.normal(0.0, [0.1, 2.0], size=(2, 500, 2)), axis=1)
+    mask = np.ones((2, 500), bool)
+    mask[1, 100:] = False
+    y[1, 100:] = 1e6  # masked frames never count
+    dof = 2 + 4.0
+    for source, want in [("data", y[mask].var(0)),
+                         ("first_differences", np.concatenate(
+                             [np.diff(y[0], axis=0), np.diff(y[1, :100], axis=0)]).var(0))]:
+        cfg = BPHMMConfig(emission="ar", prior_cov_from=source, prior_dof=dof,
+                          prior_cov_scale=0.5)
+        prior = cfg.emission_prior(2, jnp.float64 if jax.config.x64_enabled else None,
+                                   jnp.asarray(y), jnp.asarray(mask))
+        expected_cov = np.asarray(prior.scale) / (dof - 2 - 1)
+        np.testing.assert_allclose(np.diag(expected_cov), 0.5 * want, rtol=1e-4)
+    with pytest.raises(ValueError, match="needs y"):
+        BPHMMConfig().emission_prior(2)

@@ -1,4 +1,4 @@
-"""Each Gibbs block of inference/gibbs.py against its analytic conditional (tiny models)."""
+"""Each Gibbs block of inference/sweep.py against its analytic conditional (tiny models)."""
 
 import itertools
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from inference import gibbs as g
+from inference import sweep as g
 
 P_FLOOR = 1e-4  # p-value floor of the goodness-of-fit tests
 
@@ -44,7 +44,7 @@ def test_marginal_matches_enumeration(x64):
     configs = [np.array(c, bool) for c in itertools.product([0, 1], repeat=3)]
     for c1, c2 in zip(configs, configs[::-1]):
         f = np.stack([c1, c2])
-        got = np.asarray(g._marginal(jnp.asarray(f), jnp.asarray(eta), jnp.asarray(ll)))
+        got = np.asarray(g.marginal(jnp.asarray(f), jnp.asarray(eta), jnp.asarray(ll)))
         want = [brute_marginal(f[i], eta[i], ll[:, i]) for i in range(2)]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
@@ -80,20 +80,21 @@ def chi_square_pvalue(counts, probs):
 def test_feature_sweep_matches_sequential_conditionals(x64):
     eta, ll, omega = tiny_problem(1)
     f0 = np.array([[True, False, True], [False, True, False]])
-    cur = g._marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
+    cur = g.marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
     num_draws = 4000
     keys = jax.random.split(jax.random.PRNGKey(3), num_draws)
-    sweep = jax.jit(jax.vmap(lambda k: g._update_features(
+    sweep = jax.jit(jax.vmap(lambda k: g.update_features(
         k, jnp.asarray(f0), cur, jnp.asarray(omega), jnp.asarray(eta), jnp.asarray(ll))))
-    f_new, cur_new = sweep(keys)
+    f_new, cur_new, flips = sweep(keys)
     f_new = np.asarray(f_new)
     # The cached marginal follows the accepted configuration.
     i = 7
     np.testing.assert_allclose(
         np.asarray(cur_new[i]),
-        np.asarray(g._marginal(jnp.asarray(f_new[i]), jnp.asarray(eta), jnp.asarray(ll))),
+        np.asarray(g.marginal(jnp.asarray(f_new[i]), jnp.asarray(eta), jnp.asarray(ll))),
         rtol=1e-10)
     assert f_new.any(-1).all(), "a sequence lost all its features"
+    np.testing.assert_array_equal(np.asarray(flips), np.sum(f_new != f0[None], axis=(1, 2)))
     for seq in range(2):
         probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega)
         cells = list(probs)
@@ -111,7 +112,7 @@ def test_eta_update_moments():
     gamma, kappa = 0.7, 3.0
     num_draws = 4000
     keys = jax.random.split(jax.random.PRNGKey(5), num_draws)
-    eta = np.asarray(jax.jit(jax.vmap(lambda k: g._update_eta(
+    eta = np.asarray(jax.jit(jax.vmap(lambda k: g.update_eta(
         k, jnp.asarray(z), jnp.asarray(f), jnp.asarray(extent), gamma, kappa)))(keys))
     a = gamma + kappa * np.eye(num_feat)
     for i in range(num_seq):
@@ -144,7 +145,7 @@ def test_omega_update_is_beta():
     f = jnp.asarray(np.array([[1, 0, 1], [1, 0, 0], [1, 1, 0]], bool))
     mass = 1.5
     keys = jax.random.split(jax.random.PRNGKey(7), 5000)
-    omega = np.asarray(jax.jit(jax.vmap(lambda k: g._update_omega(k, f, mass)))(keys))
+    omega = np.asarray(jax.jit(jax.vmap(lambda k: g.update_omega(k, f, mass)))(keys))
     m = np.array([3, 1, 1])
     for k in range(3):
         dist = stats.beta(mass / 3 + m[k], 1 + 3 - m[k])
@@ -154,7 +155,7 @@ def test_omega_update_is_beta():
 def test_ibp_mass_conjugate_matches_grid(x64):
     omega = jnp.asarray([0.9, 0.01, 0.3, 1e-4])
     prior = (2.0, 1.0)
-    shape, rate = g._ibp_mass_posterior(omega, prior)
+    shape, rate = g.ibp_mass_posterior(omega, prior)
     grid = np.linspace(1e-4, 40, 400001)
     log_post = stats.gamma(prior[0], scale=1 / prior[1]).logpdf(grid) + np.sum(
         stats.beta(grid[:, None] / 4, 1).logpdf(np.asarray(omega)[None]), axis=1)
@@ -165,37 +166,40 @@ def test_ibp_mass_conjugate_matches_grid(x64):
 
 @pytest.mark.parametrize("which", ["stickiness", "transition_concentration"])
 def test_hyper_mh_leaves_grid_conditional_invariant(which):
+    """mh_log_scale on the collapsed (Dirichlet-multinomial) target of step 5."""
     rng = np.random.default_rng(11)
     num_feat = 3
     gamma0, kappa0 = 1.2, 4.0
-    eta = rng.gamma(gamma0 + kappa0 * np.eye(num_feat), size=(2, num_feat, num_feat))
+    f = jnp.asarray([[True, True, True], [True, False, True]])
+    z = jnp.asarray(np.stack([np.repeat(rng.choice([0, 2], 6), 4), np.repeat([0, 2, 0], 8)]))
+    counts = g.transition_counts(z, jnp.ones(z.shape, bool), num_feat, jnp.float32)
     prior = (1.0, 0.2) if which == "stickiness" else (1.5, 1.0)
 
     def log_target(x):
-        args = (eta, gamma0, x) if which == "stickiness" else (eta, x, kappa0)
-        return g._eta_log_density(jnp.asarray(args[0]), *args[1:])
+        args = (gamma0, x) if which == "stickiness" else (x, kappa0)
+        return jnp.sum(g.transition_log_marginal(counts, f, *args))
 
     grid = np.linspace(1e-3, 60.0 if which == "stickiness" else 15.0, 20001)
-    lt = np.asarray(jax.vmap(log_target)(jnp.asarray(grid)))
+    lt = np.asarray(jax.vmap(log_target)(jnp.asarray(grid, jnp.float32)), float)
     lt = lt + stats.gamma(prior[0], scale=1 / prior[1]).logpdf(grid)
     cdf = np.cumsum(np.exp(lt - lt.max()))
     cdf /= cdf[-1]
     num = 20000
     x0 = np.interp(rng.uniform(size=num), cdf, grid)  # exact draws (inverse CDF on the grid)
     keys = jax.random.split(jax.random.PRNGKey(13), num)
-    step = jax.jit(jax.vmap(lambda k, x: g._mh_log_scale(k, x, log_target, prior, 0.5)))
+    step = jax.jit(jax.vmap(lambda k, x: g.mh_log_scale(k, x, log_target, prior, 0.5)))
     x1, acc = step(keys, jnp.asarray(x0, jnp.float32))
     x1, _ = step(jax.random.split(jax.random.PRNGKey(14), num), x1)
     assert 0.2 < float(np.mean(acc)) < 0.98
     edges = np.interp(np.linspace(0, 1, 21), cdf, grid)
     edges[0], edges[-1] = -np.inf, np.inf
-    counts, _ = np.histogram(np.asarray(x1), edges)
-    assert stats.chisquare(counts).pvalue > P_FLOOR
+    counts_hist, _ = np.histogram(np.asarray(x1), edges)
+    assert stats.chisquare(counts_hist).pvalue > P_FLOOR
 
 
 def test_transition_counts_respect_extent():
     z = jnp.asarray([[0, 0, 1, 1, 2], [2, 1, 1, 0, 0]])
     extent = jnp.asarray([[True] * 5, [True, True, True, False, False]])
-    n = np.asarray(g._transition_counts(z, extent, 3, jnp.float32))
+    n = np.asarray(g.transition_counts(z, extent, 3, jnp.float32))
     assert n[0].sum() == 4 and n[0, 0, 0] == 1 and n[0, 0, 1] == 1 and n[0, 1, 2] == 1
     assert n[1].sum() == 2 and n[1, 2, 1] == 1 and n[1, 1, 1] == 1

@@ -1,0 +1,334 @@
+"""Split-merge moves for the BP-(AR-)HMM by sequential allocation (Hughes, Fox, Sudderth 2012).
+
+Target: ``p(F, z | y, ibp_mass, gamma, kappa)`` with every continuous variable integrated out:
+the feature weights (Beta-Bernoulli, :func:`inference.sweep.feature_log_marginal`), the
+transition weights (Dirichlet-multinomial, :func:`inference.sweep.transition_log_marginal`) and
+the emission parameters (conjugate marginal likelihood). The move reads no transition weight,
+emission parameter or feature weight, so step 6 of the sweep, which draws all of them from
+their conditionals given the new ``(F, z)``, completes it into an exact Gibbs step.
+
+One try:
+
+1. Two anchor frames. The first from an even mixture of the uniform law on usable frames and
+   "a used state uniformly, then one of its frames" (small states get proposed; this law
+   depends on the state, so its probability under both configurations enters the ratio);
+   the second, given the first and independently of the state, from an even mixture of the
+   uniform law and one that favours frames whose data look like the first's.
+2. ``ka = z(anchor 1)``. If ``z(anchor 2) == ka``, propose a **split** of ``ka``: anchor 2's part
+   gets a label ``kb`` drawn uniformly from the ``n_free`` features that no sequence uses.
+   Otherwise propose the **merge** of ``kb = z(anchor 2)`` into ``ka`` (``f_.ka <- f_.ka or
+   f_.kb``, ``f_.kb <- 0``, ``z = kb -> ka``): deterministic.
+3. The split proposal (:func:`_allocate`) acts on the merged configuration, which both
+   directions share. The frames of ``ka`` (all sequences using it) get a provisional
+   assignment: either the merged frames near each anchor only, or that seed refined by a few
+   anchored 2-means iterations (plug-in emissions refitted to the hard assignment, anchors
+   fixed to their halves); the proposal is an even mixture of the two. The sequences are then
+   visited in a random order, and each sequence's part is drawn given plug-in emissions
+   fitted to the sequences already allocated plus the provisional assignment of those not
+   yet visited: its pair of features ``(f_ika, f_ikb)`` in {(1, 0),
+   (0, 1), (1, 1)} with weights proportional to the likelihood of all-a, all-b, or any path,
+   and for (1, 1) its states at the merged frames by forward filtering, backward sampling of a
+   two-state sticky chain (stay probability from the mean run length of the provisional
+   assignment), anchors clamped. Every choice has an exact probability, so ``q(split | merged)`` is exact
+   in both directions (a merge evaluates the probability that the split proposal would
+   recreate the current state).
+4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchor 1 | split)
+   - log P(anchor 1 | merged) - log q(split | merged) + log n_free(merged)``, and the merge
+   ratio is its inverse.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.special import logsumexp
+
+from inference.sweep import feature_log_marginal, transition_counts, transition_log_marginal
+
+__all__ = ["collapsed_pair_log_target", "split_merge", "split_merge_once"]
+
+
+def _tree_sum0(tree):
+    return jax.tree.map(lambda a: jnp.sum(a, 0), tree)
+
+
+def _first_two(tree):
+    return jax.tree.map(lambda a: a[:2], tree)
+
+
+def _pair_code(z, ka, kb):
+    """0 where z == ka, 1 where z == kb, 2 elsewhere (a 3-state code for the statistics)."""
+    return jnp.where(z == ka, 0, jnp.where(z == kb, 1, 2)).astype(jnp.int32)
+
+
+def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass):
+    """The terms of ``log p(F, z | y, hyperparameters)`` that a move on features ka and kb
+    can change: their feature patterns, every sequence's transitions, and their frames'
+    marginal likelihood (the other features' frames are left alone by the move)."""
+    num_seq, num_feat = f.shape
+    dtype = prior2.dof.dtype
+    counts = transition_counts(z, data.extent, num_feat, dtype)
+    trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
+    m = jnp.sum(f[:, jnp.stack([ka, kb])], 0)
+    feat = jnp.sum(feature_log_marginal(m, num_seq, ibp_mass, num_feat))
+    stats = _first_two(fam.stats(data.y, data.mask, _pair_code(z, ka, kb), 3))
+    emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, stats)))
+    return trans + feat + emis
+
+
+def _pair_chain(e, merged, rho):
+    """Two-state sticky chain on the merged frames of one sequence.
+
+    e [T, 2]: log emission weights (0 where no likelihood, -inf where clamped); merged [T]
+    bool. Runs of merged frames start from (1/2, 1/2); frames outside them are ignored.
+    Returns (log filtered [T, 2], log Z, path log joint function, run ends).
+    """
+    dtype = e.dtype
+    start = merged & jnp.concatenate([jnp.ones(1, bool), ~merged[:-1]])
+    end = merged & jnp.concatenate([~merged[1:], jnp.ones(1, bool)])
+    log_p = jnp.log(jnp.stack([jnp.stack([rho, 1 - rho]), jnp.stack([1 - rho, rho])]))
+    log_init = jnp.full(2, jnp.log(jnp.asarray(0.5, dtype)))
+
+    def fwd(prev, inp):
+        e_t, s_t, m_t = inp
+        pred = jnp.where(s_t, log_init, logsumexp(prev[:, None] + log_p, axis=0))
+        la = pred + e_t
+        c = logsumexp(la)
+        la = la - c
+        return jnp.where(m_t, la, prev), (la, jnp.where(m_t, c, 0.0))
+
+    _, (log_alpha, c) = lax.scan(fwd, log_init, (e, start, merged))
+    log_z = jnp.sum(c)
+
+    def path_log_joint(x):
+        xi = x.astype(jnp.int32)
+        prev = jnp.concatenate([jnp.zeros(1, jnp.int32), xi[:-1]])
+        step = jnp.where(start, log_init[0], log_p[prev, xi])
+        emit = jnp.take_along_axis(e, xi[:, None], axis=1)[:, 0]
+        return jnp.sum(jnp.where(merged, step + emit, 0.0))
+
+    return log_alpha, log_z, path_log_joint, end, log_p
+
+
+def _allocate_sequence(key, e, merged, rho, evaluate, x_given, opt_given):
+    """Option (0: a only, 1: b only, 2: both) and part x [T] (True = b) of one sequence, with
+    the log probability of the choice; in evaluate mode, of the given choice."""
+    log_alpha, log_z, path_log_joint, end, log_p = _pair_chain(e, merged, rho)
+    log_w = jnp.stack([path_log_joint(jnp.zeros_like(merged)),
+                       path_log_joint(jnp.ones_like(merged)), log_z])
+    k_opt, k_path = jax.random.split(key)
+    opt = jnp.where(evaluate, opt_given, jax.random.categorical(k_opt, log_w))
+    u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
+
+    def bwd(nxt, inp):
+        la, m_t, u_t, end_t = inp
+        logits = jnp.where(end_t, la, la + log_p[:, nxt])
+        x_t = m_t & (u_t < jnp.exp(logits[1] - logsumexp(logits)))
+        return x_t.astype(jnp.int32), x_t
+
+    _, sampled = lax.scan(bwd, jnp.zeros((), jnp.int32), (log_alpha, merged, u, end),
+                          reverse=True)
+    path = jnp.where(opt == 2, sampled, opt == 1) & merged
+    path = jnp.where(evaluate, x_given & merged, path)
+    log_q = (log_w[opt] - logsumexp(log_w)
+             + jnp.where(opt == 2, path_log_joint(path) - log_z, 0.0))
+    return path, opt, log_q
+
+
+def _run_stay_probability(merged, codes):
+    """Stay probability of the proposal's two-state chain: 1 - 1 / (mean run length of the
+    provisional codes over the merged frames), in [0.5, 0.9999]. The anchors-only codes give
+    the runs of the merged state (sticky); the 2-means codes are as scattered as the data's
+    two halves are (a split into a core and its tail frames stays reachable)."""
+    num_seq = merged.shape[0]
+    prev_merged = jnp.concatenate([jnp.zeros((num_seq, 1), bool), merged[:, :-1]], axis=1)
+    prev_code = jnp.concatenate([jnp.full((num_seq, 1), -1, codes.dtype), codes[:, :-1]], 1)
+    starts = merged & (~prev_merged | (codes != prev_code))
+    mean_run = jnp.sum(merged) / jnp.maximum(jnp.sum(starts), 1)
+    return jnp.clip(1.0 - 1.0 / jnp.maximum(mean_run, 1.0), 0.5, 0.9999)
+
+
+def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
+    """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
+    the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them."""
+    dtype = prior2.dof.dtype
+
+    def point(code):
+        stats = _first_two(fam.stats(data.y, data.mask, code, 3))
+        return fam.point(fam.posterior(prior2, stats))
+
+    anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
+    # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
+    # one frame alone cannot fit a VAR.
+    h = config.split_merge_anchor_window
+    near = jnp.ones((1, 1, 2 * h + 1), dtype)
+
+    def around(anchor):
+        return lax.conv_general_dilated(anchor[:, None].astype(dtype), near, (1,),
+                                        [(h, h)])[:, 0] > 0
+
+    near_a, near_b = around(anchor_a), around(anchor_b)
+    seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
+                      jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
+
+    def launch(code, _):
+        ll = fam.log_lik(point(code), data.y, data.mask)
+        new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
+        return jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32), None
+
+    launched, _ = lax.scan(launch, seeds, None, length=config.split_merge_launch_iters)
+    return seeds, launched
+
+
+def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, evaluate,
+              x_given, opt_given):
+    """Sequential allocation of the merged frames (module docstring, step 3).
+
+    merged [N, T]: frames of the feature to split; anchor_a / anchor_b [N, T] one-hot; codes
+    [N, T]: the provisional assignment that stands in for the sequences not yet visited.
+    Returns (x [N, T] True = second half, opt [N], log q).
+    """
+    num_seq, num_frames = merged.shape
+    dtype = prior2.dof.dtype
+    k_order, k_seq = jax.random.split(key)
+
+    def point(stats):
+        return fam.point(fam.posterior(prior2, stats))
+
+    rho = _run_stay_probability(merged, jnp.where(codes == 1, 1, 0)).astype(dtype)
+    provisional = jax.vmap(lambda y, m, c: _first_two(fam.stats(y[None], m[None], c[None], 3)))(
+        data.y, data.mask, codes)
+
+    order = jax.random.permutation(k_order, num_seq)
+    keys = jax.random.split(k_seq, num_seq)
+
+    def visit(carry, inp):
+        allocated, done, log_q = carry
+        s, key_s = inp
+        pending = _tree_sum0(jax.tree.map(
+            lambda a: a * (~done).astype(a.dtype).reshape((-1,) + (1,) * (a.ndim - 1)),
+            provisional))
+        params = point(jax.tree.map(jnp.add, allocated, pending))
+        y_s, mask_s = data.y[s][None], data.mask[s][None]
+        ll = fam.log_lik(params, y_s, mask_s)[0]  # [T, 2]
+        e = jnp.where((data.usable[s] & merged[s])[:, None], ll, 0.0)
+        e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
+        e = e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))
+        x_s, opt_s, lq = _allocate_sequence(key_s, e, merged[s], rho, evaluate, x_given[s],
+                                            opt_given[s])
+        code = jnp.where(merged[s], x_s.astype(jnp.int32), 2)
+        stats_s = _first_two(fam.stats(y_s, mask_s, code[None], 3))
+        allocated = jax.tree.map(jnp.add, allocated, stats_s)
+        return (allocated, done.at[s].set(True),
+                log_q + jnp.where(in_s[s], lq, 0.0)), (x_s, opt_s)
+
+    zero_stats = jax.tree.map(lambda a: jnp.zeros_like(a[0]), provisional)
+    (_, _, log_q), (xs, opts) = lax.scan(
+        visit, (zero_stats, jnp.zeros(num_seq, bool), jnp.zeros((), dtype)), (order, keys))
+    x = jnp.zeros((num_seq, num_frames), bool).at[order].set(xs)
+    opt = jnp.zeros(num_seq, jnp.int32).at[order].set(opts)
+    return x, opt, log_q
+
+
+def _first_anchor_log_probs(z, usable, num_feat):
+    """[N*T] log P(anchor 1 = frame | z): an even mixture of the uniform law on usable frames
+    and "a state uniformly among those in use, then one of its frames", so that small states
+    (the usual spurious ones) are picked as often as large ones."""
+    zf, u = z.reshape(-1), usable.reshape(-1)
+    n_k = jnp.zeros(num_feat, jnp.float32).at[zf].add(u.astype(jnp.float32))
+    num_used = jnp.sum(n_k > 0)
+    lp = jnp.logaddexp(jnp.log(0.5) - jnp.log(jnp.sum(u)),
+                       jnp.log(0.5) - jnp.log(num_used) - jnp.log(jnp.maximum(n_k[zf], 1.0)))
+    return jnp.where(u, lp, -jnp.inf)
+
+
+def _second_anchor_logits(a1, data):
+    """Logits of anchor 2 given anchor 1, independent of the state: an even mixture of the
+    uniform law on the other usable frames and one favouring frames whose data are close to
+    anchor 1's (squared distance relative to its mean over frames)."""
+    dim = data.y.shape[-1]
+    usable = data.usable.reshape(-1)
+    y = data.y.reshape(-1, dim)
+    d2 = jnp.sum((y - y[a1]) ** 2, -1)
+    ok = usable & (jnp.arange(usable.size) != a1)
+    scale = jnp.sum(jnp.where(ok, d2, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+    similar = jnp.where(ok, -2.0 * d2 / jnp.maximum(scale, jnp.finfo(d2.dtype).tiny), -jnp.inf)
+    uniform = jnp.where(ok, 0.0, -jnp.inf)
+    return jnp.logaddexp(jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar)), jnp.any(ok)
+
+
+def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    """One split-merge try; returns (f, z, is_split, tried, accepted)."""
+    num_seq, num_frames = z.shape
+    dtype = prior1.dof.dtype
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    k_a1, k_a2, k_slot, k_mix, k_alloc, k_acc = jax.random.split(key, 6)
+    num_feat = f.shape[1]
+    a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat))
+    logits2, have_pair = _second_anchor_logits(a1, data)
+    a2 = jax.random.categorical(k_a2, logits2)
+    flat = z.reshape(-1)
+    ka, kb_now = flat[a1], flat[a2]
+    is_split = ka == kb_now
+    free = ~jnp.any(f, 0)
+    kb = jnp.where(is_split, jax.random.categorical(k_slot, jnp.where(free, 0.0, -jnp.inf)),
+                   kb_now)
+    tried = have_pair & (~is_split | jnp.any(free))
+
+    f_merged = f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False)
+    z_merged = jnp.where(z == kb, ka, z)
+    in_s = f_merged[:, ka]
+    n_free_merged = jnp.sum(~jnp.any(f_merged, 0)).astype(dtype)
+    merged = (z_merged == ka) & in_s[:, None]
+    anchor_a = (jnp.arange(num_seq * num_frames) == a1).reshape(num_seq, num_frames)
+    anchor_b = (jnp.arange(num_seq * num_frames) == a2).reshape(num_seq, num_frames)
+    opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
+    # The split proposal is an even mixture of two sequential allocations that differ in what
+    # stands in for the sequences not yet visited: the anchors' neighbourhoods alone (Hughes
+    # et al.; good at recreating any split of one behaviour, so duplicates can merge) or the
+    # anchored 2-means launch (good at separating two behaviours). Both share the visiting
+    # order (same key); the split is drawn from one and scored under both.
+    seeds, launched = _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config)
+    use_launch = jax.random.uniform(k_mix) < 0.5
+    first, second = jnp.where(use_launch, launched, seeds), jnp.where(use_launch, seeds, launched)
+    x, opt, log_q1 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                               first, ~is_split, z == kb, opt_now)
+    _, _, log_q2 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                             second, True, x, opt)
+    log_q = jnp.logaddexp(log_q1, log_q2) - jnp.log(2.0)
+    f_split = (f_merged.at[:, ka].set(in_s & (opt != 1))
+               .at[:, kb].set(in_s & (opt != 0)))
+    z_split = jnp.where(merged & x, kb, z_merged)
+
+    def target(fc, zc):
+        return collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
+                                         ibp_mass)
+
+    # The first anchor's law depends on the state, so its probability under each
+    # configuration enters the ratio.
+    log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat)[a1]
+                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1])
+    log_split = (target(f_split, z_split) - target(f_merged, z_merged) + log_anchor - log_q
+                 + jnp.log(jnp.maximum(n_free_merged, 1.0)))
+    log_ratio = jnp.where(is_split, log_split, -log_split)
+    accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
+    f_new = jnp.where(is_split, f_split, f_merged)
+    z_new = jnp.where(is_split, z_split, z_merged)
+    return (jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), is_split, tried, accept)
+
+
+def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    """``config.num_split_merge`` tries in a row; returns (f, z, counts [4] = split tries,
+    split accepts, merge tries, merge accepts)."""
+
+    def body(carry, key):
+        f, z = carry
+        f, z, is_split, tried, accepted = split_merge_once(key, f, z, data, prior1, fam, config,
+                                                           gamma, kappa, ibp_mass)
+        counts = jnp.stack([tried & is_split, accepted & is_split, tried & ~is_split,
+                            accepted & ~is_split]).astype(jnp.int32)
+        return (f, z), counts
+
+    (f, z), counts = lax.scan(body, (f, z), jax.random.split(key, config.num_split_merge))
+    return f, z, jnp.sum(counts, 0)

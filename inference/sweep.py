@@ -1,0 +1,599 @@
+"""One Gibbs sweep of the BP-(AR-)HMM as a pure function, one function per move.
+
+The state is :class:`GibbsState` (what is carried between sweeps) and every sweep also returns
+a :class:`SweepInfo` (what is only reported: acceptance counts per move), the kernel / state /
+info split of blackjax. :mod:`inference.gibbs` wraps :func:`sweep` in a thin
+``numpyro.infer.MCMCKernel``. Shapes: ``N`` sequences, ``T`` frames, ``D`` dims, ``L``
+candidate features; the emission log-likelihood cache is time-major ``[T, N, L]`` because the
+forward scans run over time.
+
+Order of one sweep (``config.moves`` switches the optional ones off for ablations):
+
+  1. ``"features"``: each ``f_ik`` by exact Gibbs with ``z`` summed out (:func:`update_features`);
+  2. ``"births"``: reversible-jump birth / death of a feature unique to one sequence, one
+     proposal per sequence, ``z`` summed out (:func:`birth_death`);
+  3. ``z`` by forward filtering, backward sampling (:func:`sample_states`). Steps 1-3 form a
+     partially collapsed Gibbs sampler (van Dyk and Park 2008): 1 and 2 target the z-marginal,
+     so 3 must follow them directly;
+  4. ``"split_merge"``: split-merge of features by sequential allocation
+     (:mod:`inference.split_merge`); it targets ``p(F, z | y, hyperparameters)`` with the
+     transition weights, emission parameters and feature weights integrated out;
+  5. ``"hyper"``: stickiness and transition concentration by Metropolis-Hastings on ``p(gamma,
+     kappa | F, z)`` with the transition weights integrated out (Dirichlet-multinomial);
+  6. ``eta | z, F``, ``theta | z``, ``omega | F`` from their conjugate conditionals, then
+     ``ibp_mass | omega`` (conjugate Gamma).
+
+Steps 4 and 5 read no transition weight, emission parameter or feature weight, so the draws of
+step 6, which replace all of them, complete them into exact Gibbs steps (the "trimming"
+argument of van Dyk and Park). Step 6 is always on: it is what makes the chain a sampler of
+the model at all.
+
+Numerics: forward passes run in scaled probability space with a per-frame shift equal to the
+maximum log-likelihood over the features active in the configuration being scored, so the
+best active state of every frame has scaled likelihood 1 and nothing underflows to 0/0.
+``omega`` is kept in ``[tiny, 1 - eps]`` and ``eta`` >= tiny so logs stay finite.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.scipy.special import betaln, gammaln
+
+from inference import hmm
+from models import emissions as em
+from models.bphmm import BPHMMConfig
+
+__all__ = [
+    "EmissionFamily",
+    "GibbsState",
+    "SweepData",
+    "SweepInfo",
+    "birth_death",
+    "feature_log_marginal",
+    "make_data",
+    "sample_states",
+    "sweep",
+    "transition_log_marginal",
+    "update_features",
+    "update_hyper",
+]
+
+# Unrolling the time scan gave no speed-up on a 2-core CPU (N=4, T=14000, L=20) but
+# multiplies compile time, so the scans are not unrolled.
+_UNROLL = 1
+
+
+class SweepData(NamedTuple):
+    """The data, with the masks every move needs."""
+
+    y: Any  # [N, T, D], zero at masked frames
+    mask: Any  # [N, T] observed
+    usable: Any  # [N, T] frames with a likelihood (VAR: the lags observed too)
+    extent: Any  # [N, T] frames up to the last observed one (transitions are scored there)
+
+
+class GibbsState(NamedTuple):
+    """What one sweep carries to the next."""
+
+    features: Any  # f [N, L] bool
+    feature_weights: Any  # omega [L]
+    transition_weights: Any  # eta [N, L, L]
+    emission: Any  # GaussianParams or ARParams, leading axis L
+    states: Any  # z [N, T] int32
+    ibp_mass: Any  # scalar
+    transition_concentration: Any  # gamma, scalar
+    stickiness: Any  # kappa, scalar
+    log_lik: Any  # [T, N, L] emission log-likelihood at `emission` (0 at unusable frames)
+    log_marginal: Any  # [N] forward-algorithm log p(y_i | f_i, eta_i, theta)
+
+
+class SweepInfo(NamedTuple):
+    """Counts of one sweep, per move (tries count only proposals that could be made)."""
+
+    feature_flips: Any  # f_ik changed by step 1
+    birth_tries: Any
+    birth_accepts: Any
+    death_tries: Any
+    death_accepts: Any
+    split_tries: Any
+    split_accepts: Any
+    merge_tries: Any
+    merge_accepts: Any
+    hyper_accept_rate: Any  # [2] (stickiness, transition_concentration), mean over MH steps
+
+
+def empty_info(dtype) -> SweepInfo:
+    zero = jnp.zeros((), jnp.int32)
+    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, jnp.zeros(2, dtype))
+
+
+# ---------------------------------------------------------------------------------------------
+# Emission families
+
+
+class EmissionFamily:
+    """The Gaussian (NIW) or VAR (MNIW) family of a config, as array-in / array-out methods."""
+
+    def __init__(self, config: BPHMMConfig):
+        self.config = config
+        self.gaussian = config.emission == "gaussian"
+        self.params_cls = em.GaussianParams if self.gaussian else em.ARParams
+
+    def usable(self, mask):
+        """[N, T] frames with a likelihood."""
+        return mask if self.gaussian else em._ar_mask(mask, self.config.ar_order)
+
+    def log_lik(self, params, y, mask):
+        """[N, T, K] log-likelihood of every frame under every state (0 at unusable frames)."""
+        if self.gaussian:
+            return em._gaussian_log_likelihood(params, y, mask)
+        return em._ar_log_likelihood(params, y, mask, self.config.ar_order, self.config.ar_bias)
+
+    def stats(self, y, mask, z, num_states):
+        """Sufficient statistics of the usable frames of each state (z outside 0..K-1: none)."""
+        if self.gaussian:
+            return em._gaussian_stats(y, mask, z, num_states)
+        return em._ar_stats(y, mask, z, num_states, self.config.ar_order, self.config.ar_bias)
+
+    def posterior(self, prior, stats):
+        return (em._niw_posterior if self.gaussian else em._mniw_posterior)(prior, stats)
+
+    def sample(self, key, post):
+        return (em._sample_niw if self.gaussian else em._sample_mniw)(key, post)
+
+    def log_prob(self, params, prior):
+        return (em._niw_log_prob if self.gaussian else em._mniw_log_prob)(params, prior)
+
+    def log_marginal(self, prior, post):
+        """Log marginal likelihood of the frames behind ``post`` (parameters integrated out)."""
+        return (em._niw_log_marginal if self.gaussian else em._mniw_log_marginal)(prior, post)
+
+    def point(self, post):
+        """Plug-in parameters of a posterior (its mean / mode), used to build proposals."""
+        return (em._niw_point if self.gaussian else em._mniw_point)(post)
+
+    def prior(self, data, num):
+        """The emission prior (set from ``data`` where the config says so), ``num`` states."""
+        dtype = data.y.dtype
+        prior = self.config.emission_prior(data.y.shape[-1], dtype, data.y, data.mask)
+        return em.broadcast_prior(prior, num)
+
+
+def make_data(family: EmissionFamily, y, mask) -> SweepData:
+    from models.bphmm import extent_mask
+
+    mask = jnp.asarray(mask, bool)
+    y = jnp.where(mask[..., None], jnp.asarray(y), 0.0)
+    return SweepData(y, mask, family.usable(mask), extent_mask(mask))
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward algorithm over active features
+
+
+def transition_probs(f, eta):
+    """Initial [N,L] and transition [N,L,L] probabilities restricted to the active features."""
+    fw = f.astype(eta.dtype)
+    w = eta * fw[:, None, :]
+    w_sum = jnp.sum(w, -1, keepdims=True)
+    f_sum = jnp.sum(fw, -1, keepdims=True)
+    return fw / jnp.where(f_sum > 0, f_sum, 1.0), w / jnp.where(w_sum > 0, w_sum, 1.0)
+
+
+def marginal(f, eta, ll_t):
+    """log p(y_i | f_i, eta_i, theta) [N] by the scaled forward algorithm; ll_t is [T,N,L]."""
+    init, trans = transition_probs(f, eta)
+    ll = jnp.where(f[None], ll_t, -jnp.inf)
+    shift = jnp.max(ll, -1)
+    shift = jnp.where(jnp.isfinite(shift), shift, 0.0)
+    e = jnp.exp(ll - shift[..., None])
+
+    def norm(a):
+        s = jnp.sum(a, -1)
+        return a / jnp.where(s > 0, s, 1.0)[:, None], s
+
+    a0, s0 = norm(init * e[0])
+
+    def step(a, e_t):
+        # Broadcast-multiply-sum rather than a batched dot: 2x faster for these small
+        # [N, L] x [N, L, L] products on CPU (XLA fuses it into one loop).
+        return norm(jnp.sum(a[:, :, None] * trans, axis=1) * e_t)
+
+    _, s = lax.scan(step, a0, e[1:], unroll=_UNROLL)
+    # Sum of per-step log normalisers outside the scan (tree reduction, better rounding).
+    log_z = jnp.log(s0) + jnp.sum(jnp.log(s), 0) + jnp.sum(shift, 0)
+    return jnp.where(jnp.any(f, -1), log_z, -jnp.inf)
+
+
+def sample_states(key, f, eta, ll_t, usable):
+    """z [N, T] int32 by FFBS over the active features (inference.hmm)."""
+    init, trans = transition_probs(f, eta)
+    log_lik = jnp.where(f[:, None, :], jnp.swapaxes(ll_t, 0, 1), -jnp.inf)
+    return hmm.ffbs(key, jnp.log(init), jnp.log(trans), log_lik, usable)
+
+
+# ---------------------------------------------------------------------------------------------
+# Collapsed densities
+
+
+def transition_counts(z, extent, num_feat, dtype):
+    """n[i, j, k] = #{t in extent: z_{t-1} = j, z_t = k}."""
+    num_seq = z.shape[0]
+    idx = z[:, :-1] * num_feat + z[:, 1:]
+    counts = jnp.zeros((num_seq, num_feat * num_feat), dtype)
+    counts = counts.at[jnp.arange(num_seq)[:, None], idx].add(extent[:, 1:].astype(dtype))
+    return counts.reshape(num_seq, num_feat, num_feat)
+
+
+def transition_log_marginal(counts, f, gamma, kappa):
+    """log p(z_i | f_i, gamma, kappa) [N] with the transition weights integrated out.
+
+    ``z_1`` is uniform over the active features and each active row ``j`` of counts is
+    Dirichlet-multinomial with parameters ``gamma + kappa [j == k]`` over the active ``k``:
+    ``sum_j [lgamma(A_j) - lgamma(A_j + n_j.) + sum_k lgamma(a_jk + n_jk) - lgamma(a_jk)]``.
+    ``counts`` [N, L, L] from :func:`transition_counts`.
+    """
+    num_feat = f.shape[-1]
+    dtype = counts.dtype
+    a = gamma + kappa * jnp.eye(num_feat, dtype=dtype)
+    block = f[:, :, None] & f[:, None, :]
+    a_row = jnp.sum(jnp.where(block, a, 0.0), -1)  # [N, L]
+    n_row = jnp.sum(counts, -1)
+    per_entry = jnp.where(block, gammaln(a + counts) - gammaln(a), 0.0)
+    per_row = jnp.where(f, gammaln(a_row) - gammaln(a_row + n_row), 0.0)
+    num_on = jnp.sum(f, -1).astype(dtype)
+    return jnp.sum(per_row, -1) + jnp.sum(per_entry, (-2, -1)) - jnp.log(num_on)
+
+
+def feature_log_marginal(num_using, num_seq, ibp_mass, num_feat):
+    """log p(f_{.k}) of one pattern with ``num_using`` ones, omega_k integrated out: [L].
+
+    ``omega_k ~ Beta(ibp_mass / L, 1)`` gives ``B(a + m, 1 + N - m) / B(a, 1)``.
+    """
+    a = ibp_mass / num_feat
+    m = num_using.astype(jnp.result_type(ibp_mass))
+    return betaln(a + m, 1.0 + num_seq - m) - betaln(a, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 1: features
+
+
+def update_features(key, f, cur, omega, eta, ll_t):
+    """Sequential exact Gibbs over k, vectorised over sequences; returns (f, cur, flips)."""
+    num_seq, num_feat = f.shape
+    prior_logit = jnp.log(omega) - jnp.log1p(-omega)
+    u = jax.random.uniform(key, (num_feat, num_seq), dtype=eta.dtype)
+
+    def body(k, carry):
+        f, cur, flips = carry
+        fk = f[:, k]
+        flip = marginal(f.at[:, k].set(~fk), eta, ll_t)
+        on = jnp.where(fk, cur, flip)
+        off = jnp.where(fk, flip, cur)
+        # off = -inf when k is the last active feature: the all-off configuration is impossible.
+        logit = jnp.where(off == -jnp.inf, jnp.inf, prior_logit[k] + on - off)
+        new = u[k] < jax.nn.sigmoid(logit)
+        flips = flips + jnp.sum(new != fk).astype(jnp.int32)
+        return f.at[:, k].set(new), jnp.where(new, on, off), flips
+
+    return lax.fori_loop(0, num_feat, body, (f, cur, jnp.zeros((), jnp.int32)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 2: reversible-jump births and deaths of unique features
+
+
+def _window(key, i, data, max_width):
+    """A window of sequence i's observed frames: length log-uniform on [min(10, max_width),
+    max_width] (as many short windows, for short behaviours, as long ones), start uniform;
+    chosen independently of the state."""
+    num_seq, num_frames = data.mask.shape
+    hi = min(max_width, num_frames)
+    lo = min(10, hi)
+    key_len, key_start = jax.random.split(key)
+    u = jax.random.uniform(key_len)
+    width = jnp.clip(jnp.floor(lo * (hi / lo) ** u).astype(jnp.int32), lo, hi)
+    start = jax.random.randint(key_start, (), 0, num_frames - width + 1)
+    t = jnp.arange(num_frames)
+    return ((jnp.arange(num_seq) == i)[:, None] & (t >= start)[None] & (t < start + width)[None]
+            & data.mask)
+
+
+def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
+    """One birth or death proposal for sequence i (Fox et al. 2014, section 5), z summed out.
+
+    The move acts on ``(f_ik, theta_k)`` for a feature k that no other sequence uses, with the
+    feature weight omega_k integrated out (Beta-Bernoulli, :func:`feature_log_marginal`: the
+    pattern with sequence i alone on has ``a / N`` times the probability of the empty one,
+    ``a = ibp_mass / L``). Sequence i's other features and every other sequence are untouched,
+    so the target is ``prior(theta_k) p(f_.k) p(y_i | f_i, eta_i, theta)``.
+
+    * Birth (probability 1/2): k uniform among the ``n_free`` features no sequence uses,
+      ``theta_k' ~ q = rho prior + (1 - rho) post_W``, where ``post_W`` is the conjugate
+      posterior given a random window W of sequence i (its statistics times
+      ``birth_sharpness``), and ``rho = birth_prior_weight``.
+    * Death (probability 1/2): k uniform among the ``n_unique`` features only i uses; the
+      reverse birth draws theta_k from q, so q enters the ratio at the current theta_k. With the
+      prior in the mixture, q(theta_k) >= rho prior(theta_k): a feature that explains nothing
+      dies with probability of order rho instead of never.
+
+    Ratio of a birth (a death is its inverse, with ``n_free + 1`` and ``n_unique`` counted
+    after / before the death):
+      p(y_i | on) / p(y_i | off) * (a / N) * prior(theta') / q(theta') * n_free / (n_unique + 1).
+    A dead feature keeps its old theta_k in the state: no move reads an unused feature's theta
+    before step 6 redraws it from the prior. The window is an auxiliary choice made
+    independently of the state, so each window defines its own reversible kernel.
+    """
+    params, f, cur, ll_t = carry
+    num_seq, num_feat = f.shape
+    dtype = cur.dtype
+    k_dir, k_win, k_slot, k_mix, k_theta, k_acc = jax.random.split(key, 6)
+    seq = jnp.arange(num_seq) == i
+    used_by_others = jnp.any(f & ~seq[:, None], axis=0)
+    unique = f[i] & ~used_by_others
+    free = ~jnp.any(f, axis=0)
+    n_unique = jnp.sum(unique).astype(dtype)
+    n_free = jnp.sum(free).astype(dtype)
+    birth = jax.random.uniform(k_dir, dtype=dtype) < 0.5
+    pool = jnp.where(birth, free, unique)
+    possible = jnp.any(pool)
+    k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf))
+    k = jnp.where(possible, k, 0)
+
+    window = _window(k_win, i, data, config.birth_window)
+    stats = fam.stats(data.y, window, jnp.zeros_like(data.mask, jnp.int32), 1)
+    stats = jax.tree.map(lambda a: a * config.birth_sharpness, stats)
+    post = fam.posterior(prior1, stats)
+    rho = config.birth_prior_weight
+    from_prior = jax.random.uniform(k_mix, dtype=dtype) < rho
+    proposal = type(post)(*[jnp.where(from_prior, a, b) for a, b in zip(prior1, post)])
+    theta_new = fam.sample(k_theta, proposal)
+    theta_old = fam.params_cls(*[p[k][None] for p in params])
+    theta = fam.params_cls(*[jnp.where(birth, a, b) for a, b in zip(theta_new, theta_old)])
+    log_prior = fam.log_prob(theta, prior1)[0]
+    log_q = jnp.logaddexp(jnp.log(rho) + log_prior,
+                          jnp.log1p(-rho) + fam.log_prob(theta, post)[0])
+
+    ll_i = ll_t[:, i]  # [T, L]
+    y_i, mask_i = data.y[i][None], data.mask[i][None]
+    col = fam.log_lik(theta_new, y_i, mask_i)[0, :, 0]
+    ll_i_new = ll_i.at[:, k].set(jnp.where(birth, col, ll_i[:, k]))
+    f_i_new = f[i].at[k].set(birth)
+    marg_new = marginal(f_i_new[None], eta[i][None], ll_i_new[:, None])[0]
+
+    log_a_over_n = jnp.log(ibp_mass / num_feat) - jnp.log(jnp.asarray(num_seq, dtype))
+    log_birth = (log_a_over_n + log_prior - log_q + jnp.log(jnp.maximum(n_free, 1.0))
+                 - jnp.log(n_unique + 1.0))
+    log_death = (-log_a_over_n + log_q - log_prior + jnp.log(jnp.maximum(n_unique, 1.0))
+                 - jnp.log(n_free + 1.0))
+    log_ratio = marg_new - cur[i] + jnp.where(birth, log_birth, log_death)
+    log_u = jnp.log(jax.random.uniform(k_acc, dtype=dtype))
+    accept = possible & (log_u < log_ratio)  # NaN ratio -> reject
+    params = fam.params_cls(*[
+        p.at[k].set(jnp.where(accept & birth, n[0], p[k])) for p, n in zip(params, theta_new)])
+    f = f.at[i].set(jnp.where(accept, f_i_new, f[i]))
+    cur = cur.at[i].set(jnp.where(accept, marg_new, cur[i]))
+    ll_t = ll_t.at[:, i].set(jnp.where(accept, ll_i_new, ll_i))
+    tries = jnp.stack([possible & birth, possible & ~birth]).astype(jnp.int32)
+    accepts = jnp.stack([accept & birth, accept & ~birth]).astype(jnp.int32)
+    return (params, f, cur, ll_t), tries, accepts
+
+
+def birth_death(key, params, f, cur, eta, ll_t, data, prior1, fam, config, ibp_mass):
+    """Step 2: one birth-or-death proposal per sequence, in sequence order.
+
+    Returns (params, f, cur, ll_t, tries [2], accepts [2]) with (birth, death) counts.
+    """
+    num_seq = f.shape[0]
+    keys = jax.random.split(key, num_seq * config.num_birth_proposals)
+
+    def body(b, carry):
+        state, tries, accepts = carry
+        state, t, a = _birth_death_one(keys[b], b % num_seq, state, eta, data, prior1, fam,
+                                       config, ibp_mass)
+        return state, tries + t, accepts + a
+
+    zero = jnp.zeros(2, jnp.int32)
+    (params, f, cur, ll_t), tries, accepts = lax.fori_loop(
+        0, num_seq * config.num_birth_proposals, body, ((params, f, cur, ll_t), zero, zero))
+    return params, f, cur, ll_t, tries, accepts
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 5: hyperparameters with the transition weights integrated out
+
+
+def _log_gamma_density(x, shape, rate):
+    return shape * jnp.log(rate) - gammaln(shape) + (shape - 1) * jnp.log(x) - rate * x
+
+
+def mh_log_scale(key, value, log_target, prior, step):
+    """Random-walk MH on log(value) for a Gamma(prior) variable; returns (new, accepted)."""
+    key_prop, key_acc = jax.random.split(key)
+    prop = value * jnp.exp(step * jax.random.normal(key_prop, dtype=value.dtype))
+    shape, rate = prior
+
+    def total(x):  # target in log(x): density times the Jacobian x
+        return log_target(x) + _log_gamma_density(x, shape, rate) + jnp.log(x)
+
+    log_ratio = total(prop) - total(value)
+    accept = jnp.log(jax.random.uniform(key_acc, dtype=value.dtype)) < log_ratio
+    return jnp.where(accept, prop, value), accept
+
+
+def update_hyper(key, counts, f, gamma, kappa, config):
+    """Step 5: ``num_hyper_steps`` MH steps each on stickiness and transition concentration.
+
+    Target ``p(gamma, kappa | F, z)``: the Gamma hyperpriors times
+    :func:`transition_log_marginal` summed over sequences (the transition weights integrated
+    out, so the chain is not pinned by the prior draws of the unused entries of eta).
+    Returns (gamma, kappa, acceptance rates [2] = (stickiness, transition_concentration)).
+    """
+    dtype = counts.dtype
+    step = config.hyper_step_size
+
+    def body(carry, key):
+        gamma, kappa = carry
+        k_kappa, k_gamma = jax.random.split(key)
+        acc = jnp.zeros(2, dtype)
+        if config.resample_stickiness:
+            kappa, a = mh_log_scale(
+                k_kappa, kappa, lambda x: jnp.sum(transition_log_marginal(counts, f, gamma, x)),
+                config.stickiness_prior, step)
+            acc = acc.at[0].set(a)
+        if config.resample_transition_concentration:
+            gamma, a = mh_log_scale(
+                k_gamma, gamma, lambda x: jnp.sum(transition_log_marginal(counts, f, x, kappa)),
+                config.transition_concentration_prior, step)
+            acc = acc.at[1].set(a)
+        return (gamma, kappa), acc
+
+    keys = jax.random.split(key, config.num_hyper_steps)
+    (gamma, kappa), acc = lax.scan(body, (gamma, kappa), keys)
+    return gamma, kappa, jnp.mean(acc, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Step 6: conjugate draws
+
+
+def eta_shapes(counts, f, gamma, kappa):
+    """Gamma shapes of the eta draw: a + counts [N,L,L] and the block scales' shapes [N,L]."""
+    num_feat = f.shape[1]
+    a = gamma + kappa * jnp.eye(num_feat, dtype=counts.dtype)
+    block = f[:, :, None] & f[:, None, :]
+    scale_shape = jnp.sum(jnp.where(block, a, 0.0), -1)
+    return a + counts, jnp.where(f, scale_shape, 1.0)
+
+
+def eta_from_log_gammas(f, log_g, log_s):
+    """eta^i | z^i, f_i from log Gamma(a + n) draws log_g and scale draws log_s.
+
+    Over the active block, pi_j = normalised Gamma(a_jk + n_jk) ~ Dirichlet(a_j + n_j) and
+    eta_j = pi_j * S_j with S_j ~ Gamma(sum_k a_jk) (the likelihood sees only pi_j, so the
+    scale keeps its prior); entries outside the block have n = 0: prior Gamma(a) draws.
+    """
+    block = f[:, :, None] & f[:, None, :]
+    log_pi = jax.nn.log_softmax(jnp.where(block, log_g, -jnp.inf), axis=-1)
+    log_eta = jnp.where(block, log_pi + log_s[..., None], log_g)
+    return jnp.maximum(jnp.exp(log_eta), jnp.finfo(log_g.dtype).tiny)
+
+
+def update_eta(key, z, f, extent, gamma, kappa):
+    """eta [N,L,L] | z, f on its own (one loggamma draw each)."""
+    counts = transition_counts(z, extent, f.shape[1], jnp.result_type(gamma))
+    shape_g, shape_s = eta_shapes(counts, f, gamma, kappa)
+    key_g, key_s = jax.random.split(key)
+    return eta_from_log_gammas(f, jax.random.loggamma(key_g, shape_g),
+                               jax.random.loggamma(key_s, shape_s))
+
+
+def omega_shapes(f, ibp_mass):
+    """Beta(mass / L + m_k, 1 + N - m_k) parameters of the omega draw, [L] each."""
+    num_seq, num_feat = f.shape
+    m = jnp.sum(f, 0).astype(jnp.result_type(ibp_mass))
+    return ibp_mass / num_feat + m, 1.0 + num_seq - m
+
+
+def clip_unit(x):
+    dtype = x.dtype
+    return jnp.clip(x, jnp.finfo(dtype).tiny, 1.0 - jnp.finfo(dtype).epsneg)
+
+
+def omega_from_log_gammas(log_x, log_y):
+    """Beta draw X / (X + Y) from log-Gamma draws (stable for small shapes)."""
+    return clip_unit(jnp.exp(log_x - jnp.logaddexp(log_x, log_y)))
+
+
+def update_omega(key, f, ibp_mass):
+    """omega_k | f ~ Beta(mass / L + m_k, 1 + N - m_k) on its own."""
+    a, b = omega_shapes(f, ibp_mass)
+    log_x, log_y = multi_loggamma(key, [a, b])
+    return omega_from_log_gammas(log_x, log_y)
+
+
+def multi_loggamma(key, shapes):
+    """One loggamma call for a list of shape arrays (one compiled sampler instead of many)."""
+    flat = jnp.concatenate([jnp.ravel(s) for s in shapes])
+    draws = jax.random.loggamma(key, flat)
+    out, start = [], 0
+    for s in shapes:
+        out.append(draws[start:start + s.size].reshape(s.shape))
+        start += s.size
+    return out
+
+
+def ibp_mass_posterior(omega, prior):
+    """ibp_mass | omega ~ Gamma(shape + L, rate - sum(log omega) / L) (conjugate): (shape, rate)."""
+    shape, rate = prior
+    num_feat = omega.shape[0]
+    return shape + num_feat, rate - jnp.sum(jnp.log(omega)) / num_feat
+
+
+# ---------------------------------------------------------------------------------------------
+# The sweep
+
+
+def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily) -> GibbsState:
+    """Recompute the caches (log-likelihood and forward marginal) from the parameters."""
+    ll_t = jnp.swapaxes(fam.log_lik(state.emission, data.y, data.mask), 0, 1)
+    return state._replace(log_lik=ll_t, log_marginal=marginal(
+        state.features, state.transition_weights, ll_t))
+
+
+def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
+          fam: EmissionFamily) -> tuple[GibbsState, SweepInfo]:
+    """One full sweep (see the module docstring); pure, jit-able, static shapes."""
+    from inference import split_merge
+
+    moves = config.moves
+    num_seq, num_frames, dim = data.y.shape
+    num_feat = config.num_features
+    dtype = state.log_marginal.dtype
+    (k_feat, k_birth, k_z, k_split, k_hyper, k_draws, k_theta) = jax.random.split(key, 7)
+    f, cur, ll_t = state.features, state.log_marginal, state.log_lik
+    eta, omega, params = state.transition_weights, state.feature_weights, state.emission
+    gamma, kappa, mass = state.transition_concentration, state.stickiness, state.ibp_mass
+    info = empty_info(dtype)
+
+    if "features" in moves:
+        f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t)
+        info = info._replace(feature_flips=flips)
+    prior1 = fam.prior(data, 1)
+    if "births" in moves and config.num_birth_proposals > 0:
+        params, f, cur, ll_t, tries, accepts = birth_death(
+            k_birth, params, f, cur, eta, ll_t, data, prior1, fam, config, mass)
+        info = info._replace(birth_tries=tries[0], death_tries=tries[1],
+                             birth_accepts=accepts[0], death_accepts=accepts[1])
+    z = sample_states(k_z, f, eta, ll_t, data.usable)
+    if "split_merge" in moves and config.num_split_merge > 0:
+        f, z, sm = split_merge.split_merge(k_split, f, z, data, prior1, fam, config, gamma,
+                                           kappa, mass)
+        info = info._replace(split_tries=sm[0], split_accepts=sm[1], merge_tries=sm[2],
+                             merge_accepts=sm[3])
+    counts = transition_counts(z, data.extent, num_feat, dtype)
+    if "hyper" in moves and config.num_hyper_steps > 0:
+        gamma, kappa, rate = update_hyper(k_hyper, counts, f, gamma, kappa, config)
+        info = info._replace(hyper_accept_rate=rate)
+    # Step 6: eta, omega and the unit-rate Gamma of the ibp_mass draw share one loggamma call
+    # (each call site costs seconds of compile time).
+    shape_g, shape_s = eta_shapes(counts, f, gamma, kappa)
+    shape_a, shape_b = omega_shapes(f, mass)
+    log_g, log_s, log_x, log_y, log_m = multi_loggamma(
+        k_draws, [shape_g, shape_s, shape_a, shape_b,
+                  jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
+    eta = eta_from_log_gammas(f, log_g, log_s)
+    post = fam.posterior(fam.prior(data, num_feat), fam.stats(data.y, data.mask, z,
+                                                                    num_feat))
+    params = fam.sample(k_theta, post)
+    omega = omega_from_log_gammas(log_x, log_y)
+    if config.resample_ibp_mass:
+        _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
+        mass = jnp.exp(log_m[0]) / rate
+    new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
+    return refresh(new, data, fam), info
