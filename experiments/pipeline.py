@@ -4,7 +4,8 @@
 
 Stages (`STAGES`, also drawn as the `framework` figure):
 1. demonstrations from the testbed (`models.driving.demonstrations`), standardised;
-2. BP-HMM states by Gibbs sampling under numpyro MCMC (`inference.gibbs.fit_bphmm`, two chains);
+2. BP-HMM states by Gibbs sampling under numpyro MCMC (`inference.gibbs.fit_bphmm`, four chains
+   started over-dispersed);
 3. labelling: every learned state gets a behaviour. The paper has a human supervisor do it;
    here the default matches learned states to the true behaviours (Hungarian on frame overlap)
    and writes the mapping to `figures/pipeline_labels.json`, which a user can edit and pass
@@ -32,7 +33,6 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -67,16 +67,17 @@ STAGES = (
 )
 
 SCALE_SETTINGS = {
-    # num_frames per sequence, sweeps, chains, MC draws per state, logged epochs, horizon
-    "tiny": dict(num_sequences=2, num_frames=6000, num_features=10, num_warmup=20,
-                 num_samples=15, num_chains=2, mc_samples=20_000, truth_samples=20_000,
-                 num_epochs=3000, horizon=3, num_beliefs=32),
-    "default": dict(num_sequences=4, num_frames=14000, num_features=20, num_warmup=400,
-                    num_samples=200, num_chains=2, mc_samples=10**6, truth_samples=200_000,
-                    num_epochs=40_000, horizon=8, num_beliefs=128),
-    "paper": dict(num_sequences=4, num_frames=14000, num_features=30, num_warmup=1000,
-                  num_samples=1000, num_chains=4, mc_samples=10**6, truth_samples=10**6,
-                  num_epochs=200_000, horizon=20, num_beliefs=256),
+    # emission family, sequences x frames, truncation, sweeps, chains (over-dispersed starts),
+    # MC draws per state, logged epochs, horizon
+    "tiny": dict(emission="ar", num_sequences=2, num_frames=6000, num_features=10,
+                 num_warmup=20, num_samples=15, num_chains=2, mc_samples=20_000,
+                 truth_samples=20_000, num_epochs=3000, horizon=3, num_beliefs=32),
+    "default": dict(emission="ar", num_sequences=4, num_frames=14000, num_features=20,
+                    num_warmup=200, num_samples=100, num_chains=4, mc_samples=10**6,
+                    truth_samples=200_000, num_epochs=40_000, horizon=8, num_beliefs=128),
+    "paper": dict(emission="ar", num_sequences=4, num_frames=14000, num_features=30,
+                  num_warmup=1000, num_samples=1000, num_chains=4, mc_samples=10**6,
+                  truth_samples=10**6, num_epochs=200_000, horizon=20, num_beliefs=256),
 }
 DELTA = 0.95  # confidence level (the paper's convention)
 
@@ -145,6 +146,18 @@ def load_labels(path: Path, state_ids, behaviours) -> np.ndarray:
     return labels
 
 
+def state_gaussians(y, mask, segmentation, state_ids):
+    """GaussianParams of the observed frames of each listed state (sample mean and covariance)."""
+    from models.emissions import GaussianParams
+
+    means, covs = [], []
+    for k in state_ids:
+        frames = y[mask & (segmentation == k)]
+        means.append(frames.mean(0))
+        covs.append(np.cov(frames, rowvar=False) + 1e-9 * np.eye(y.shape[-1]))
+    return GaussianParams(np.asarray(means), np.asarray(covs))
+
+
 def decode_epochs(frames, mask, params, standardiser):
     """Behaviour of each epoch: the learned state maximising the summed frame log-likelihood."""
     import jax.numpy as jnp
@@ -205,7 +218,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     y = np.where(demos.mask[..., None], y, 0.0)
     _stage("demonstrations generated", t0)
 
-    bp_config = BPHMMConfig(num_features=s["num_features"], emission="gaussian")
+    bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
+                            ar_bias=s["emission"] == "ar")
     fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
                     num_chains=s["num_chains"], progress_bar=True)
     segmentation = np.asarray(fit.segmentation)
@@ -243,8 +257,16 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                                                                 & (dwell < config.epoch_frames))]})
     one_to_one = K == nb and len(set(labels.tolist())) == nb
 
-    params = fit.emission_params()
-    params = GaussianParams(np.asarray(params.mean)[persistent], np.asarray(params.cov)[persistent])
+    # The ML decision rule of the paper needs one Gaussian per state. With Gaussian emissions
+    # they are the learned emission parameters; with VAR emissions (whose likelihood needs the
+    # lagged frames, so it cannot decode a single frame) they are the mean and covariance of
+    # the frames each persistent state was assigned.
+    if bp_config.emission == "gaussian":
+        learned = fit.emission_params()
+        params = GaussianParams(np.asarray(learned.mean)[persistent],
+                                np.asarray(learned.cov)[persistent])
+    else:
+        params = state_gaussians(y, demos.mask, segmentation, persistent)
     obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
                              simultaneous="matrix")
     E_D = np.asarray(obs.probs, np.float64)
@@ -387,30 +409,33 @@ def plot_segmentation(demos, segmentation, labels, behaviours):
     return fig
 
 
-def mcmc_diagnostics(idata):
+# Label-invariant per-draw statistics: R-hat across chains is meaningful for these (feature
+# labels are exchangeable, so a per-label quantity can disagree between converged chains).
+DIAGNOSTIC_STATS = ("num_active_states", "obs_log_lik", "hamming_to_point", "num_shared_features")
+
+
+def mcmc_diagnostics(fit):
+    """Trace and rank plots of the label-invariant statistics, their R-hat / ESS, and the
+    acceptance rate of each move (:attr:`inference.gibbs.BPHMMResult.diagnostics`)."""
     import arviz as az
     import matplotlib.pyplot as plt
 
-    names = [v for v in ("num_active_states", "log_joint", "lp") if v in idata.sample_stats]
-    # arviz plots posterior variables: view the chain-level statistics as one.
-    stats_view = az.InferenceData(posterior=idata.sample_stats[names])
-    with warnings.catch_warnings():
-        # A statistic constant within every chain (short runs) has an undefined R-hat: arviz
-        # warns and returns NaN, which the JSON keeps as "nan".
-        warnings.simplefilter("ignore", RuntimeWarning)
-        summary = az.summary(stats_view, var_names=names, kind="diagnostics")
+    names = list(DIAGNOSTIC_STATS)
+    stats_view = az.InferenceData(posterior=fit.idata.sample_stats[names])
+    diag = fit.diagnostics
     # One figure: a trace row per statistic, then their rank plots in the last row.
     cols = max(2, len(names))
     fig, axes = plt.subplots(len(names) + 1, cols, figsize=(5 * cols, 2.6 * (len(names) + 1)),
                              squeeze=False)
     az.plot_trace(stats_view, var_names=names, axes=axes[:-1, :2], compact=True)
     az.plot_rank(stats_view, var_names=names, ax=axes[-1, :len(names)])
+    for ax, name in zip(axes[:-1, 0], names):
+        ax.set_title(f"{name}  (R-hat {diag['rhat'][name]:.3f}, "
+                     f"ESS {diag['ess_bulk'][name]:.0f})", fontsize=9)
     for ax in list(axes[:-1, 2:].ravel()) + list(axes[-1, len(names):]):
         ax.set_axis_off()
     fig.tight_layout()
-    stats = {name: {col: float(summary.loc[name, col]) for col in summary.columns}
-             for name in names}
-    return fig, stats
+    return fig, diag
 
 
 def plot_report(report):
@@ -500,13 +525,14 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         "hamming": report["hamming"], "hamming_per_sequence": per_seq,
         "num_states_posterior": report["num_states_posterior"], "labels": report["labels"],
     }, plot_segmentation(demos, seg, extras["labels"], BEHAVIOURS))
-    fig, stats = mcmc_diagnostics(fit.idata)
+    fig, diag = mcmc_diagnostics(fit)
     save_outputs(out_dir, "mcmc_diagnostics", {
         "num_chains": int(fit.idata.posterior.sizes["chain"]),
         "num_draws": int(fit.idata.posterior.sizes["draw"]),
-        "summary": stats,
-        "rhat": {k: v.get("r_hat") for k, v in stats.items()},
-        "ess_bulk": {k: v.get("ess_bulk") for k, v in stats.items()},
+        "statistics": list(DIAGNOSTIC_STATS),
+        "rhat": {k: diag["rhat"][k] for k in DIAGNOSTIC_STATS},
+        "ess_bulk": {k: diag["ess_bulk"][k] for k in DIAGNOSTIC_STATS},
+        "acceptance": diag["acceptance"],
     }, fig)
     save_outputs(out_dir, "pipeline", report, plot_report(report))
     print_table(report)

@@ -216,6 +216,11 @@ class BPHMMGibbs(MCMCKernel):
                 return jax.tree.map(lambda a: a[0], st)
 
             stats = jax.vmap(window_stats)(seqs, starts)
+            # Features switched off keep their prior draws: a window fit would make the feature
+            # step switch them on as ready-made duplicates.
+            on = jnp.arange(num_feat) < n_init
+            stats = jax.tree.map(
+                lambda a: a * on.reshape((-1,) + (1,) * (a.ndim - 1)).astype(a.dtype), stats)
             theta = fam.sample(key_theta, fam.posterior(fam.prior(data, num_feat), stats))
             for name, value in zip(self._param_sites, theta):
                 values[name] = value

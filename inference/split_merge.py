@@ -10,10 +10,11 @@ their conditionals given the new ``(F, z)``, completes it into an exact Gibbs st
 One try:
 
 1. Two anchor frames. The first from an even mixture of the uniform law on usable frames and
-   "a used state uniformly, then one of its frames" (small states get proposed; this law
-   depends on the state, so its probability under both configurations enters the ratio);
-   the second, given the first and independently of the state, from an even mixture of the
-   uniform law and one that favours frames whose data look like the first's.
+   "a used state uniformly, then one of its frames" (small states get proposed); the second,
+   given the first, from an even mixture of the uniform law, one that favours frames whose
+   data look like the first's (merges of look-alike states) and the uniform law on the first
+   anchor's state (splits). Both laws depend on the state, so the anchors' probability under
+   both configurations enters the ratio.
 2. ``ka = z(anchor 1)``. If ``z(anchor 2) == ka``, propose a **split** of ``ka``: anchor 2's part
    gets a label ``kb`` drawn uniformly from the ``n_free`` features that no sequence uses.
    Otherwise propose the **merge** of ``kb = z(anchor 2)`` into ``ka`` (``f_.ka <- f_.ka or
@@ -25,15 +26,15 @@ One try:
    fixed to their halves); the proposal is an even mixture of the two. The sequences are then
    visited in a random order, and each sequence's part is drawn given plug-in emissions
    fitted to the sequences already allocated plus the provisional assignment of those not
-   yet visited: its pair of features ``(f_ika, f_ikb)`` in {(1, 0),
-   (0, 1), (1, 1)} with weights proportional to the likelihood of all-a, all-b, or any path,
-   and for (1, 1) its states at the merged frames by forward filtering, backward sampling of a
-   two-state sticky chain (stay probability from the mean run length of the provisional
-   assignment), anchors clamped. Every choice has an exact probability, so ``q(split | merged)`` is exact
-   in both directions (a merge evaluates the probability that the split proposal would
-   recreate the current state).
-4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchor 1 | split)
-   - log P(anchor 1 | merged) - log q(split | merged) + log n_free(merged)``, and the merge
+   yet visited: its pair of features ``(f_ika, f_ikb)`` in {(1, 0), (0, 1), (1, 1)} with
+   weights proportional to the likelihood of all-a, all-b, or any path, and for (1, 1) its
+   states at the merged frames by forward filtering, backward sampling of a two-state sticky
+   chain (stay probability from the mean run length of the provisional assignment), anchors
+   clamped. Every choice has an exact probability, so ``q(split | merged)`` is exact in both
+   directions (a merge evaluates the probability that the split proposal would recreate the
+   current state).
+4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchors | split)
+   - log P(anchors | merged) - log q(split | merged) + log n_free(merged)``, and the merge
    ratio is its inverse.
 """
 
@@ -118,7 +119,8 @@ def _allocate_sequence(key, e, merged, rho, evaluate, x_given, opt_given):
     log_w = jnp.stack([path_log_joint(jnp.zeros_like(merged)),
                        path_log_joint(jnp.ones_like(merged)), log_z])
     k_opt, k_path = jax.random.split(key)
-    opt = jnp.where(evaluate, opt_given, jax.random.categorical(k_opt, log_w))
+    opt = jnp.where(evaluate, opt_given,
+                    jax.random.categorical(k_opt, log_w).astype(jnp.int32))
     u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
 
     def bwd(nxt, inp):
@@ -243,19 +245,27 @@ def _first_anchor_log_probs(z, usable, num_feat):
     return jnp.where(u, lp, -jnp.inf)
 
 
-def _second_anchor_logits(a1, data):
-    """Logits of anchor 2 given anchor 1, independent of the state: an even mixture of the
-    uniform law on the other usable frames and one favouring frames whose data are close to
-    anchor 1's (squared distance relative to its mean over frames)."""
+def _second_anchor_log_probs(a1, z, data):
+    """[N*T] log P(anchor 2 = frame | anchor 1, z): an even mixture of the uniform law on the
+    other usable frames, a law favouring frames whose data are close to anchor 1's (squared
+    distance relative to its mean over frames; proposes merges of look-alike states), and
+    the uniform law on the other usable frames of anchor 1's state (proposes splits)."""
     dim = data.y.shape[-1]
     usable = data.usable.reshape(-1)
+    zf = z.reshape(-1)
     y = data.y.reshape(-1, dim)
     d2 = jnp.sum((y - y[a1]) ** 2, -1)
     ok = usable & (jnp.arange(usable.size) != a1)
     scale = jnp.sum(jnp.where(ok, d2, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
     similar = jnp.where(ok, -2.0 * d2 / jnp.maximum(scale, jnp.finfo(d2.dtype).tiny), -jnp.inf)
     uniform = jnp.where(ok, 0.0, -jnp.inf)
-    return jnp.logaddexp(jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar)), jnp.any(ok)
+    same = ok & (zf == zf[a1])
+    parts = [jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar)]
+    parts.append(jnp.where(jnp.any(same), jax.nn.log_softmax(jnp.where(same, 0.0, -jnp.inf)),
+                           -jnp.inf))
+    # An empty "same state" part (anchor 1 alone in its state) leaves a two-part mixture.
+    num_parts = jnp.where(jnp.any(same), 3.0, 2.0)
+    return logsumexp(jnp.stack(parts), axis=0) - jnp.log(num_parts), jnp.any(ok)
 
 
 def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
@@ -266,14 +276,15 @@ def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mas
     k_a1, k_a2, k_slot, k_mix, k_alloc, k_acc = jax.random.split(key, 6)
     num_feat = f.shape[1]
     a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat))
-    logits2, have_pair = _second_anchor_logits(a1, data)
-    a2 = jax.random.categorical(k_a2, logits2)
+    a1 = a1.astype(jnp.int32)
+    logits2, have_pair = _second_anchor_log_probs(a1, z, data)
+    a2 = jax.random.categorical(k_a2, logits2).astype(jnp.int32)
     flat = z.reshape(-1)
     ka, kb_now = flat[a1], flat[a2]
     is_split = ka == kb_now
     free = ~jnp.any(f, 0)
-    kb = jnp.where(is_split, jax.random.categorical(k_slot, jnp.where(free, 0.0, -jnp.inf)),
-                   kb_now)
+    new_slot = jax.random.categorical(k_slot, jnp.where(free, 0.0, -jnp.inf)).astype(z.dtype)
+    kb = jnp.where(is_split, new_slot, kb_now)
     tried = have_pair & (~is_split | jnp.any(free))
 
     f_merged = f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False)
@@ -308,7 +319,9 @@ def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mas
     # The first anchor's law depends on the state, so its probability under each
     # configuration enters the ratio.
     log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat)[a1]
-                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1])
+                  + _second_anchor_log_probs(a1, z_split, data)[0][a2]
+                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1]
+                  - _second_anchor_log_probs(a1, z_merged, data)[0][a2])
     log_split = (target(f_split, z_split) - target(f_merged, z_merged) + log_anchor - log_q
                  + jnp.log(jnp.maximum(n_free_merged, 1.0)))
     log_ratio = jnp.where(is_split, log_split, -log_split)

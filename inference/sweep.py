@@ -342,7 +342,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     birth = jax.random.uniform(k_dir, dtype=dtype) < 0.5
     pool = jnp.where(birth, free, unique)
     possible = jnp.any(pool)
-    k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf))
+    k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf)).astype(jnp.int32)
     k = jnp.where(possible, k, 0)
 
     window = _window(k_win, i, data, config.birth_window)

@@ -58,6 +58,7 @@ __all__ = [
     "MOVES",
     "bphmm_model",
     "data_variance",
+    "pooled_var_fit",
     "emission_sites",
     "extent_mask",
 ]
@@ -83,6 +84,13 @@ class BPHMMConfig:
       prior_kappa, prior_dof, prior_cov_scale: NIW/MNIW prior on the emissions
         (``models.emissions.default_niw/default_mniw``; ``prior_dof=None`` means D + 2,
         E[cov] = prior_cov_scale * C). prior_col_precision: MNIW column precision.
+      prior_coef_from: VAR only: the prior mean M of every state's coefficients, "zero"
+        (Fox et al. 2014, who fit 10 Hz motion capture), "data" (the least-squares VAR fit of
+        all frames pooled) or "auto" (default, "data"). At high frame rates the coefficients
+        are near the identity; with M = 0 the matrix-normal prior, whose spread scales with
+        the small innovation covariance, then charges every extra state heavily and merges
+        behaviours that differ only in their fixed point (measured on the testbed: splitting
+        phone from mirror cost ~5000 nats of collapsed log posterior with M = 0).
       prior_cov_from: where C comes from (:meth:`emission_prior`): "fixed" (C = I), "data"
         (per-dimension variance of the observed frames), "first_differences" (variance of
         frame-to-frame differences) or "auto" (default: "data" for Gaussian emissions,
@@ -129,6 +137,7 @@ class BPHMMConfig:
     prior_dof: float | None = None
     prior_cov_scale: float = 1.0
     prior_cov_from: str = "auto"
+    prior_coef_from: str = "auto"
     prior_col_precision: float = 10.0
     moves: tuple = ("features", "births", "split_merge", "hyper")
     init_num_features: int | None = None
@@ -160,6 +169,8 @@ class BPHMMConfig:
         if not (isinstance(self.birth_prior_weight, (int, float))
                 and 0.0 < self.birth_prior_weight < 1.0):
             fail("birth_prior_weight", "must be a number in (0, 1)")
+        if self.prior_coef_from not in ("auto", "zero", "data"):
+            fail("prior_coef_from", "must be one of ('auto', 'zero', 'data')")
         if self.prior_cov_from not in _PRIOR_COV_FROM:
             fail("prior_cov_from", f"must be one of {_PRIOR_COV_FROM}")
         if self.emission not in _EMISSIONS:
@@ -228,9 +239,35 @@ class BPHMMConfig:
         if self.emission == "gaussian":
             return em.default_niw(dim, kappa=self.prior_kappa, dof=self.prior_dof,
                                   cov_scale=cov_scale, scale=scale, dtype=dtype)
-        return em.default_mniw(dim, self.ar_order, bias=self.ar_bias,
-                               col_precision=self.prior_col_precision, dof=self.prior_dof,
-                               cov_scale=cov_scale, scale=scale, dtype=dtype)
+        prior = em.default_mniw(dim, self.ar_order, bias=self.ar_bias,
+                                col_precision=self.prior_col_precision, dof=self.prior_dof,
+                                cov_scale=cov_scale, scale=scale, dtype=dtype)
+        if self.prior_coef_source == "data":
+            if y is None:
+                raise ValueError("BPHMMConfig.prior_coef_from = 'data' needs y; use 'zero' for "
+                                 "draws from the prior")
+            prior = prior._replace(loc=pooled_var_fit(y, mask, self.ar_order, self.ar_bias)
+                                   .astype(prior.loc.dtype))
+        return prior
+
+    @property
+    def prior_coef_source(self) -> str:
+        """Resolved ``prior_coef_from``: "zero" or "data" (VAR only)."""
+        if self.prior_coef_from != "auto":
+            return self.prior_coef_from
+        return "data"
+
+
+def pooled_var_fit(y, mask, order, bias):
+    """[D, P] least-squares VAR(order) coefficients of all usable frames pooled (ridge 1e-6
+    relative to the design's scale): the prior mean of every state's coefficients when
+    ``prior_coef_from = "data"``."""
+    y = jnp.asarray(y)
+    mask = jnp.ones(y.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
+    stats = em._ar_stats(y, mask, jnp.zeros(mask.shape, jnp.int32), 1, order, bias)
+    sxx, syx = stats.sum_xx[0], stats.sum_yx[0]
+    ridge = 1e-6 * jnp.trace(sxx) / sxx.shape[0] + jnp.finfo(y.dtype).tiny
+    return jnp.linalg.solve(sxx + ridge * jnp.eye(sxx.shape[0], dtype=sxx.dtype), syx.T).T
 
 
 def data_variance(y, mask=None, *, differences=False):

@@ -29,7 +29,7 @@ def test_config_rejects_bad_values(field, value):
 def test_config_defaults_and_replace():
     cfg = BPHMMConfig()
     assert cfg.num_features == 20 and cfg.emission == "gaussian" and cfg.ibp_concentration == 1
-    ar = cfg.replace(emission="ar", ar_order=2, prior_cov_from="fixed")
+    ar = cfg.replace(emission="ar", ar_order=2, prior_cov_from="fixed", prior_coef_from="zero")
     assert ar.emission_prior(3).loc.shape == (3, 6)
     assert cfg.prior_cov_source == "data" and ar.replace(prior_cov_from="auto").prior_cov_source \
         == "first_differences"
@@ -82,7 +82,7 @@ def test_inverse_wishart_matches_emissions():
 
 
 def prior_draws(config, num, num_seq=4, num_frames=30, dim=2, seed=0):
-    config = config.replace(prior_cov_from="fixed")
+    config = config.replace(prior_cov_from="fixed", prior_coef_from="zero")
     return Predictive(bphmm_model, num_samples=num)(
         jax.random.PRNGKey(seed), config=config, num_sequences=num_seq, num_frames=num_frames,
         dim=dim)

@@ -1,4 +1,6 @@
-"""Geweke's (2004) joint-distribution test of the whole BP-HMM sweep on a tiny model.
+"""Geweke's (2004) joint-distribution test of the whole BP-HMM sweep on a tiny model, with
+every move on (feature flips, births/deaths, split-merge, collapsed hyperparameter updates),
+with masks (an interior dropout and trailing padding) and with VAR(2) emissions.
 
 Marginal-conditional simulator: independent draws (theta, y) from the model's prior
 (``numpyro.infer.Predictive``). Successive-conditional simulator: theta_t ~ sweep(. | theta_{t-1},
@@ -24,10 +26,13 @@ STAT_NAMES = ("omega", "num_on", "distinct_states", "self_transitions", "mean_y"
               "stickiness")
 
 
-def geweke_config(emission="gaussian"):
-    return BPHMMConfig(num_features=3, emission=emission, ibp_mass_prior=(2.0, 1.0),
+def geweke_config(emission="gaussian", ar_order=1):
+    """Every move on (features, births/deaths, split-merge, collapsed hyperparameters)."""
+    return BPHMMConfig(num_features=3, emission=emission, ar_order=ar_order,
+                       ibp_mass_prior=(2.0, 1.0),
                        transition_concentration_prior=(2.0, 1.0), stickiness_prior=(2.0, 0.5),
-                       prior_dof=D + 4.0, prior_cov_from="fixed", num_birth_proposals=1,
+                       prior_dof=D + 4.0, prior_cov_from="fixed", prior_coef_from="zero",
+                       num_birth_proposals=1,
                        birth_window=4, hyper_step_size=0.5, num_split_merge=2,
                        num_hyper_steps=2)
 
@@ -47,11 +52,21 @@ def test_statistics(values, y):
 test_statistics.__test__ = False  # a helper, not a test
 
 
-def run_geweke(config, num_iter, num_prior, seed):
-    mask = jnp.ones((N, T), bool)
+def geweke_mask(masked):
+    """All observed, or an interior dropout in sequence 0 and trailing padding in sequence 1."""
+    mask = np.ones((N, T), bool)
+    if masked:
+        mask[0, 3] = False
+        mask[1, T - 2:] = False
+    return jnp.asarray(mask)
+
+
+def run_geweke(config, num_iter, num_prior, seed, masked=False):
+    mask = geweke_mask(masked)
     sizes = dict(num_sequences=N, num_frames=T, dim=D)
     key_prior, key_init, key_chain = jax.random.split(jax.random.PRNGKey(seed), 3)
-    prior = Predictive(bphmm_model, num_samples=num_prior)(key_prior, config=config, **sizes)
+    prior = Predictive(bphmm_model, num_samples=num_prior)(key_prior, mask=mask, config=config,
+                                                           **sizes)
     valid = np.asarray(jnp.all(jnp.any(prior["features"] > 0, -1), -1))
     latents = [k for k in prior if k != "obs"]
     prior_stats = np.asarray(jax.vmap(test_statistics)(
@@ -106,9 +121,17 @@ def test_geweke_reduced():
     check(geweke_zscores(prior_stats, chain_stats), 4.5)
 
 
+def test_geweke_reduced_var2_masked():
+    prior_stats, chain_stats = run_geweke(geweke_config("ar", ar_order=2), num_iter=3000,
+                                          num_prior=3000, seed=2, masked=True)
+    assert np.isfinite(chain_stats).all()
+    check(geweke_zscores(prior_stats, chain_stats), 4.5)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("emission", ["gaussian", "ar"])
-def test_geweke_full(emission):
-    prior_stats, chain_stats = run_geweke(geweke_config(emission), num_iter=60000,
-                                          num_prior=60000, seed=1)
+@pytest.mark.parametrize("emission, ar_order, masked", [
+    ("gaussian", 1, False), ("gaussian", 1, True), ("ar", 1, False), ("ar", 2, True)])
+def test_geweke_full(emission, ar_order, masked):
+    prior_stats, chain_stats = run_geweke(geweke_config(emission, ar_order), num_iter=60000,
+                                          num_prior=60000, seed=1, masked=masked)
     check(geweke_zscores(prior_stats, chain_stats, num_batches=50), 4.0)
