@@ -1,19 +1,52 @@
-"""BP-HMM / BP-AR-HMM Gibbs sweep at the paper's scale (4 x 14000 x 9, L = 20).
+"""BP-HMM / BP-AR-HMM sampler benchmarks: sweep speed at the paper's scale, and mixing.
 
-Prints, for each emission family:
+``--mode speed``: the Gibbs sweep at the paper's scale (4 x 14000 x 9, L = 20). Prints, for
+each emission family:
   * seconds per full sweep (feature updates, re-seeding moves, FFBS, conjugate updates,
     hyperparameters, log joint), compile time excluded, median of several sweeps;
   * sweeps and wall time (compile excluded) until the normalised Hamming distance of the
     current state sequence to the truth drops below 0.05 on generated data with six states.
 
-Baseline: pyhsmm's weak-limit sticky HDP-HMM Gibbs sweep (compiled C++, no feature moves),
-measured on the same kind of data and machine (2-core CPU): 0.13 s/sweep (Gaussian) and
-0.26-0.38 s/sweep (AR(1)). pyhsmm is not installed here, so these are the issue's reference
-numbers; the ratio is ours / theirs (target <= 2). The lower bound on the same hardware, one
-scaled forward pass batched over the 4 sequences (``inference.hmm.forward_filter``), is
-measured in this run and printed as well.
+  Baseline: pyhsmm's weak-limit sticky HDP-HMM Gibbs sweep (compiled C++, no feature moves),
+  measured on the same kind of data and machine (2-core CPU): 0.13 s/sweep (Gaussian) and
+  0.26-0.38 s/sweep (AR(1)). pyhsmm is not installed here, so these are the issue's reference
+  numbers; the ratio is ours / theirs (target <= 2). The lower bound on the same hardware, one
+  scaled forward pass batched over the 4 sequences (``inference.hmm.forward_filter``), is
+  measured in this run and printed as well.
 
-Usage: python benchmarks/bench_bphmm.py [--frames 14000] [--sweeps 5] [--max-sweeps 200]
+``--mode mixing``: two versions of the sampler, measured in the same run through the
+``BPHMMConfig.moves`` ablation switch (FFBS and the conjugate draws of the transition weights,
+emissions, feature weights and IBP mass always run):
+  * ``baseline``: ``moves=("features",)``, what the old sampler effectively had: exact Gibbs
+    flips of the feature indicators only, with no working birth/death move of unique features,
+    no split-merge and no collapsed (transition-weights-integrated-out) stickiness /
+    concentration updates (they stay at their config values);
+  * ``full``: all four moves ``("features", "births", "split_merge", "hyper")``.
+  Data: ``benchmarks.bphmm_data.generate`` (3 x 1500 x 4 by default, 5-8 behaviours, some
+  shared by every sequence and some unique to one, segments of 30-150 frames, closest pair
+  of behaviours 2-3 noise sd apart; Gaussian, and VAR(1) with a bias per behaviour fitted with
+  ``ar_bias=True``). For each emission x seed x version:
+  * ``fit_bphmm`` with 4 chains (sequential), ``--warmup`` + ``--samples`` sweeps per chain:
+    the number of states with >= 1% of the frames in ``.segmentation`` against the same count
+    for the truth, the Hamming distance of ``.segmentation`` to the truth, and R-hat over the
+    chains of ``num_active_states`` and ``obs_log_lik`` (``.diagnostics``; a statistic that is
+    constant within every chain gets R-hat 1 if all chains agree on it, else inf);
+  * time to Hamming <= 0.05: one more chain (``BPHMMGibbs`` jitted directly, as the speed
+    mode does), the Hamming distance of its states to the truth after every sweep, up to
+    ``--trace-sweeps`` sweeps; sweeps and seconds (sweep wall time only: compile and the
+    Hamming checks excluded) until the first sweep at <= 0.05.
+  One table, a row per emission x version over the seeds, with pass/fail against the targets
+  (states >= 1% equal to the truth's and Hamming <= 0.05 in every seed; R-hat <= 1.1 in every
+  seed) and the ratio full / baseline of the time to Hamming <= 0.05. Compiled programs are
+  shared across seeds through JAX's persistent compilation cache (a temporary directory unless
+  ``--jax-cache`` names one), so only the first seed of each configuration pays for compiling;
+  each run has a process of its own (see :func:`mixing`).
+
+Usage: python benchmarks/bench_bphmm.py [--mode speed|mixing|all]
+  speed:  [--frames 14000] [--sweeps 5] [--max-sweeps 200] [--check-every 5]
+  mixing: [--mix-frames 1500] [--warmup 100] [--samples 100] [--chains 4] [--seeds 3]
+          [--trace-sweeps N] [--features 20] [--json PATH] [--jax-cache DIR]
+  both:   [--emission gaussian|ar|both]
 """
 
 from __future__ import annotations
@@ -25,8 +58,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.bphmm_data import generate
 from inference import hmm
-from inference.gibbs import BPHMMGibbs, normalised_hamming
+from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming
 from models.bphmm import BPHMMConfig
 
 REFERENCE = {"gaussian": (0.13, 0.13), "ar": (0.26, 0.38)}
@@ -59,18 +93,26 @@ def six_state_data(emission, num_seq=4, num_frames=14000, dim=9, seg_mean=300, s
     return jnp.asarray(y, jnp.float32), jnp.ones((num_seq, num_frames), bool), z
 
 
-def bench(emission, num_frames, num_sweeps, max_sweeps, check_every):
-    y, mask, z_true = six_state_data(emission, num_frames=num_frames)
-    config = BPHMMConfig(num_features=20, emission=emission, ar_bias=emission == "ar")
+def compiled_kernel(config, y, mask, key):
+    """BPHMMGibbs(config) with jitted init and sweep: (initial state, compiled sweep
+    ``sweep(state, y, mask)``, seconds of init (compile included), seconds compiling the
+    sweep)."""
     kernel = BPHMMGibbs(config)
     t0 = time.perf_counter()
     init = jax.jit(lambda key, y, m: kernel.init(key, 0, None, (y, m), {}))
-    state = jax.block_until_ready(init(jax.random.PRNGKey(0), y, mask))
+    state = jax.block_until_ready(init(key, y, mask))
     t_init = time.perf_counter() - t0
     sweep = jax.jit(lambda s, y, m: kernel.sample(s, (y, m), {}))
     t0 = time.perf_counter()
     sweep = sweep.lower(state, y, mask).compile()
     t_compile = time.perf_counter() - t0
+    return state, sweep, t_init, t_compile
+
+
+def bench(emission, num_frames, num_sweeps, max_sweeps, check_every):
+    y, mask, z_true = six_state_data(emission, num_frames=num_frames)
+    config = BPHMMConfig(num_features=20, emission=emission, ar_bias=emission == "ar")
+    state, sweep, t_init, t_compile = compiled_kernel(config, y, mask, jax.random.PRNGKey(0))
 
     # Sweeps until Hamming < 0.05 (wall time excludes compile and the Hamming checks).
     wall, reached, ham = 0.0, None, 1.0
@@ -115,16 +157,243 @@ def bench(emission, num_frames, num_sweeps, max_sweeps, check_every):
     return per_sweep, reached
 
 
+VERSIONS = {"baseline": ("features",),
+            "full": ("features", "births", "split_merge", "hyper")}
+TARGET_HAMMING = 0.05
+TARGET_RHAT = 1.1
+MIN_SHARE = 0.01  # a state counts if it holds >= 1% of the observed frames
+
+
+def states_over(z, mask, share=MIN_SHARE):
+    """Number of labels of z holding >= share of the observed frames."""
+    counts = np.unique(np.asarray(z)[np.asarray(mask, bool)], return_counts=True)[1]
+    return int(np.sum(counts >= share * counts.sum()))
+
+
+def chain_rhat(result, name):
+    """R-hat of a label-invariant statistic from ``result.diagnostics``; arviz gives NaN for a
+    statistic constant within every chain: 1.0 if all chains hold the same value, else inf."""
+    value = result.diagnostics["rhat"][name]
+    if np.isfinite(value):
+        return float(value)
+    draws = np.asarray(result.stats[name])
+    return 1.0 if np.all(draws == draws.flat[0]) else float("inf")
+
+
+def time_to_hamming(config, y, mask, z_true, key, max_sweeps, target=TARGET_HAMMING):
+    """One chain, Hamming distance of its states to the truth after every sweep: (sweeps,
+    seconds) at the first sweep with distance <= target (None, None if not within max_sweeps),
+    the sweep seconds spent in all, the sweeps run, the last distance, the median seconds per
+    sweep, and the compile seconds. Seconds count the sweeps only (compile and the Hamming
+    checks excluded); a start already at <= target gives 0 sweeps."""
+    state, sweep, t_init, t_compile = compiled_kernel(config, y, mask, key)
+    z_true, mask_np = np.asarray(z_true), np.asarray(mask)
+    ham = normalised_hamming(z_true, np.asarray(state.z["states"]), mask_np)
+    reached = (0, 0.0) if ham <= target else (None, None)
+    wall, times = 0.0, []
+    while reached[0] is None and len(times) < max_sweeps:
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(sweep(state, y, mask))
+        times.append(time.perf_counter() - t0)
+        wall += times[-1]
+        ham = normalised_hamming(z_true, np.asarray(state.z["states"]), mask_np)
+        if ham <= target:
+            reached = (len(times), wall)
+    return {"sweeps": reached[0], "seconds": reached[1], "spent": wall, "ran": len(times),
+            "last": ham, "per_sweep": float(np.median(times)) if times else float("nan"),
+            "compile": t_init + t_compile}
+
+
+def mixing_run(emission, seed, version, args):
+    """One emission x seed x version of the mixing benchmark (a dict of measurements)."""
+    y, mask, z_true, info = generate(emission, seed, num_frames=args.mix_frames,
+                                     return_info=True)
+    config = BPHMMConfig(num_features=args.features, emission=emission,
+                         ar_bias=emission == "ar", moves=VERSIONS[version])
+    key_fit, key_trace = jax.random.split(jax.random.PRNGKey(1000 + seed))
+    t0 = time.perf_counter()
+    result = fit_bphmm(key_fit, y, mask, config, args.warmup, args.samples,
+                       num_chains=args.chains, chain_method="sequential", progress_bar=False)
+    seg = result.segmentation
+    t_fit = time.perf_counter() - t0
+    row = {"emission": emission, "seed": seed, "version": version,
+           "true_states": states_over(z_true, mask), "K": info["num_behaviours"],
+           "unique": len(info["unique"]), "separation": info["min_separation"],
+           "states": states_over(seg, mask), "hamming": normalised_hamming(z_true, seg, mask),
+           "rhat_k": chain_rhat(result, "num_active_states"),
+           "rhat_ll": chain_rhat(result, "obs_log_lik"),
+           "accept": result.diagnostics["acceptance"], "fit_seconds": t_fit}
+    jy, jm = jnp.asarray(y), jnp.asarray(mask)
+    row["trace"] = time_to_hamming(config, jy, jm, z_true, key_trace,
+                                   args.trace_sweeps or args.warmup + args.samples)
+    return row
+
+
+def _fmt_rhat(value):
+    return "inf" if value == float("inf") else (f"{value:.2f}" if value < 100 else ">100")
+
+
+def _fmt_vals(values, fmt):
+    return "/".join("-" if v is None else format(v, fmt) for v in values)
+
+
+def _reached(row):
+    return row["trace"]["seconds"] is not None
+
+
+def _ratio(full, base):
+    """full / baseline of the time to Hamming <= target, with censoring: a run that never got
+    there is known only to take longer than the sweep seconds it spent."""
+    f_ok, b_ok = _reached(full), _reached(base)
+    f = full["trace"]["seconds"] if f_ok else full["trace"]["spent"]
+    b = base["trace"]["seconds"] if b_ok else base["trace"]["spent"]
+    if not f_ok and not b_ok:
+        return "n/a"
+    if b == 0:
+        return "n/a" if f_ok and f == 0 else "inf"
+    r = f / b
+    return f"{r:.2f}" if f_ok and b_ok else (f"<{r:.2f}" if f_ok else f">{r:.2f}")
+
+
+def print_mixing(rows, total_seconds, args):
+    def verdict(ok):
+        return "PASS" if ok else "FAIL"
+
+    print("\nPer run (states: >= 1% of frames, segmentation / truth; t->0.05: sweeps, seconds "
+          "of one extra chain)")
+    print(f"{'emission':<9}{'seed':>4} {'version':<9}{'K':>2}{'uniq':>5}{'sep':>5}"
+          f"{'states':>8}{'Hamming':>9}{'Rhat K':>8}{'Rhat ll':>8}{'t->0.05':>14}"
+          f"{'s/sweep':>9}{'fit s':>7}  accept b/d/s/m")
+    for r in rows:
+        t = r["trace"]
+        hit = (f"{t['sweeps']} / {t['seconds']:.1f}s" if _reached(r)
+               else f">{t['ran']} ({t['last']:.3f})")
+        acc = "/".join("-" if not np.isfinite(v) else f"{v:.2f}" for v in r["accept"].values())
+        print(f"{r['emission']:<9}{r['seed']:>4} {r['version']:<9}{r['K']:>2}{r['unique']:>5}"
+              f"{r['separation']:>5.2f}{r['states']:>4} / {r['true_states']:<2}"
+              f"{r['hamming']:>8.3f}{_fmt_rhat(r['rhat_k']):>8}{_fmt_rhat(r['rhat_ll']):>8}"
+              f"{hit:>14}"
+              f"{t['per_sweep']:>9.3f}{r['fit_seconds']:>7.0f}  {acc}")
+
+    print(f"\nMixing: {args.chains} chains x ({args.warmup} warmup + {args.samples} samples), "
+          f"{len(args.seed_list)} seeds {args.seed_list}, data 3 x {args.mix_frames} x 4, "
+          f"L = {args.features}; values per seed separated by '/'")
+    print(f"{'emission':<9}{'version':<9}{'states (true)':>16}{'Hamming':>22}{'max Rhat K':>11}"
+          f"{'max Rhat ll':>12}{'sweeps->0.05':>14}{'s->0.05':>16}  states  Hamming  Rhat")
+    for emission in args.emissions:
+        for version in VERSIONS:
+            rs = [r for r in rows if r["emission"] == emission and r["version"] == version]
+            if not rs:
+                continue
+            states = _fmt_vals([r["states"] for r in rs], "d")
+            truth = _fmt_vals([r["true_states"] for r in rs], "d")
+            ham = _fmt_vals([r["hamming"] for r in rs], ".3f")
+            rk = max(r["rhat_k"] for r in rs)
+            rl = max(r["rhat_ll"] for r in rs)
+            sweeps = _fmt_vals([r["trace"]["sweeps"] for r in rs], "d")
+            secs = _fmt_vals([r["trace"]["seconds"] for r in rs], ".1f")
+            ok_states = all(r["states"] == r["true_states"] for r in rs)
+            ok_ham = all(r["hamming"] <= TARGET_HAMMING for r in rs)
+            ok_rhat = all(max(r["rhat_k"], r["rhat_ll"]) <= TARGET_RHAT for r in rs)
+            print(f"{emission:<9}{version:<9}{states + ' (' + truth + ')':>16}{ham:>22}"
+                  f"{_fmt_rhat(rk):>11}{_fmt_rhat(rl):>12}{sweeps:>14}{secs:>16}  "
+                  f"{verdict(ok_states):<8}{verdict(ok_ham):<9}{verdict(ok_rhat)}")
+    print("('-': Hamming <= 0.05 not reached within the trace's sweeps)")
+    print("\nTime to Hamming <= 0.05, full / baseline (per seed; '<' / '>': one side never got "
+          "there, so the ratio is bounded by the sweep seconds it spent):")
+    for emission in args.emissions:
+        pairs = []
+        for seed in args.seed_list:
+            get = {r["version"]: r for r in rows if r["emission"] == emission
+                   and r["seed"] == seed}
+            if "full" in get and "baseline" in get:
+                pairs.append(_ratio(get["full"], get["baseline"]))
+        print(f"  {emission:<9}" + "  ".join(pairs))
+    print(f"\nTotal mixing benchmark time: {total_seconds:.0f} s ({total_seconds / 60:.1f} min)")
+
+
+def _set_cache(cache):
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _isolated_run(emission, seed, version, args, cache):
+    _set_cache(cache)
+    return mixing_run(emission, seed, version, args)
+
+
+def mixing(args):
+    """Every emission x seed x version in a fresh (spawned) process: XLA's CPU backend keeps
+    every executable it has loaded mapped, and a dozen compiled sweeps in one process exceed
+    Linux's default limit of 65530 memory maps ("LLVM ERROR: Unable to allocate section
+    memory"). The persistent compilation cache, shared by the processes, still compiles each
+    configuration once."""
+    import json
+    import multiprocessing
+    import shutil
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    cache = args.jax_cache or tempfile.mkdtemp(prefix="bench_bphmm_jax_")
+    spawn = multiprocessing.get_context("spawn")
+    t_start = time.perf_counter()
+    rows = []
+    try:
+        for emission in args.emissions:
+            for seed in args.seed_list:
+                for version in VERSIONS:
+                    t0 = time.perf_counter()
+                    with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
+                        r = pool.submit(_isolated_run, emission, seed, version, args,
+                                        cache).result()
+                    rows.append(r)
+                    print(f"[{emission} seed {seed} {version}] states {r['states']} "
+                          f"(true {r['true_states']}), Hamming {r['hamming']:.3f}, R-hat "
+                          f"{_fmt_rhat(r['rhat_k'])}/{_fmt_rhat(r['rhat_ll'])}, t->0.05 "
+                          f"{r['trace']['sweeps']} sweeps, "
+                          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    finally:
+        if args.jax_cache is None:
+            shutil.rmtree(cache, ignore_errors=True)
+    total = time.perf_counter() - t_start
+    print_mixing(rows, total, args)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"args": {k: v for k, v in vars(args).items()}, "rows": rows,
+                       "total_seconds": total}, fh, indent=1, default=float)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=14000)
-    parser.add_argument("--sweeps", type=int, default=5, help="sweeps timed at least")
-    parser.add_argument("--max-sweeps", type=int, default=200)
-    parser.add_argument("--check-every", type=int, default=5)
+    parser.add_argument("--mode", choices=["speed", "mixing", "all"], default="all")
     parser.add_argument("--emission", choices=["gaussian", "ar", "both"], default="both")
+    speed = parser.add_argument_group("speed mode")
+    speed.add_argument("--frames", type=int, default=14000)
+    speed.add_argument("--sweeps", type=int, default=5, help="sweeps timed at least")
+    speed.add_argument("--max-sweeps", type=int, default=200)
+    speed.add_argument("--check-every", type=int, default=5)
+    mix = parser.add_argument_group("mixing mode")
+    mix.add_argument("--mix-frames", type=int, default=1500, help="frames per sequence")
+    mix.add_argument("--warmup", type=int, default=100)
+    mix.add_argument("--samples", type=int, default=100)
+    mix.add_argument("--chains", type=int, default=4)
+    mix.add_argument("--seeds", type=int, default=3, help="data seeds 0..seeds-1")
+    mix.add_argument("--trace-sweeps", type=int, default=None,
+                     help="most sweeps of the time-to-0.05 chain (default warmup + samples)")
+    mix.add_argument("--features", type=int, default=20, help="truncation L")
+    mix.add_argument("--json", default=None, help="also write the per-run rows there")
+    mix.add_argument("--jax-cache", default=None,
+                     help="persistent compilation cache directory (default: a temporary one)")
     args = parser.parse_args(argv)
-    for emission in (["gaussian", "ar"] if args.emission == "both" else [args.emission]):
-        bench(emission, args.frames, args.sweeps, args.max_sweeps, args.check_every)
+    args.emissions = ["gaussian", "ar"] if args.emission == "both" else [args.emission]
+    args.seed_list = list(range(args.seeds))
+    if args.mode in ("speed", "all"):
+        for emission in args.emissions:
+            bench(emission, args.frames, args.sweeps, args.max_sweeps, args.check_every)
+    if args.mode in ("mixing", "all"):
+        mixing(args)
 
 
 if __name__ == "__main__":

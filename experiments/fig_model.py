@@ -45,7 +45,8 @@ def model_relations(emission: str = "ar"):
 
     from models.bphmm import BPHMMConfig, bphmm_model
 
-    config = BPHMMConfig(num_features=3, emission=emission, prior_cov_from="fixed")
+    config = BPHMMConfig(num_features=3, emission=emission, prior_cov_from="fixed",
+                         prior_coef_from="zero")
     y = jnp.zeros((2, 6, 2))
     mask = jnp.ones((2, 6), dtype=bool)
     return get_model_relations(bphmm_model, model_args=(y, mask), model_kwargs={"config": config})

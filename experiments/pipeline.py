@@ -218,8 +218,10 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     y = np.where(demos.mask[..., None], y, 0.0)
     _stage("demonstrations generated", t0)
 
+    # 120 Hz markers: VAR coefficients near the identity, so the coefficient prior is centred
+    # on the pooled fit (models.bphmm.BPHMMConfig.prior_coef_from explains the measurement).
     bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
-                            ar_bias=s["emission"] == "ar")
+                            ar_bias=s["emission"] == "ar", prior_coef_from="data")
     fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
                     num_chains=s["num_chains"], progress_bar=True)
     segmentation = np.asarray(fit.segmentation)

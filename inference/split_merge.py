@@ -1,6 +1,7 @@
 """Split-merge moves for the BP-(AR-)HMM by sequential allocation (Hughes, Fox, Sudderth 2012).
 
-Target: ``p(F, z | y, ibp_mass, gamma, kappa)`` with every continuous variable integrated out:
+Target: ``p(F, z | y, ibp_mass, gamma, kappa)`` with every continuous variable integrated out
+(``z`` at every frame, trailing padding included, as the chain generates it):
 the feature weights (Beta-Bernoulli, :func:`inference.sweep.feature_log_marginal`), the
 transition weights (Dirichlet-multinomial, :func:`inference.sweep.transition_log_marginal`) and
 the emission parameters (conjugate marginal likelihood). The move reads no transition weight,
@@ -69,7 +70,9 @@ def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp
     marginal likelihood (the other features' frames are left alone by the move)."""
     num_seq, num_feat = f.shape
     dtype = prior2.dof.dtype
-    counts = transition_counts(z, data.extent, num_feat, dtype)
+    # Transitions over every frame, trailing padding included: the move relabels the states
+    # there too, and they are draws of the same chain (FFBS imputes them so), not free values.
+    counts = transition_counts(z, jnp.ones_like(data.extent), num_feat, dtype)
     trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
     m = jnp.sum(f[:, jnp.stack([ka, kb])], 0)
     feat = jnp.sum(feature_log_marginal(m, num_seq, ibp_mass, num_feat))

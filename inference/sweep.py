@@ -45,7 +45,7 @@ from jax.scipy.special import betaln, gammaln
 
 from inference import hmm
 from models import emissions as em
-from models.bphmm import BPHMMConfig
+from models.bphmm import BPHMMConfig, extent_mask
 
 __all__ = [
     "EmissionFamily",
@@ -164,8 +164,7 @@ class EmissionFamily:
 
 
 def make_data(family: EmissionFamily, y, mask) -> SweepData:
-    from models.bphmm import extent_mask
-
+    """The data with masked frames zeroed, and the masks every move needs."""
     mask = jnp.asarray(mask, bool)
     y = jnp.where(mask[..., None], jnp.asarray(y), 0.0)
     return SweepData(y, mask, family.usable(mask), extent_mask(mask))
@@ -549,7 +548,7 @@ def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily) -> GibbsSta
 def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
           fam: EmissionFamily) -> tuple[GibbsState, SweepInfo]:
     """One full sweep (see the module docstring); pure, jit-able, static shapes."""
-    from inference import split_merge
+    from inference import split_merge  # imports this module's collapsed densities
 
     moves = config.moves
     num_seq, num_frames, dim = data.y.shape

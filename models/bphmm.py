@@ -86,11 +86,14 @@ class BPHMMConfig:
         E[cov] = prior_cov_scale * C). prior_col_precision: MNIW column precision.
       prior_coef_from: VAR only: the prior mean M of every state's coefficients, "zero"
         (Fox et al. 2014, who fit 10 Hz motion capture), "data" (the least-squares VAR fit of
-        all frames pooled) or "auto" (default, "data"). At high frame rates the coefficients
-        are near the identity; with M = 0 the matrix-normal prior, whose spread scales with
-        the small innovation covariance, then charges every extra state heavily and merges
-        behaviours that differ only in their fixed point (measured on the testbed: splitting
-        phone from mirror cost ~5000 nats of collapsed log posterior with M = 0).
+        all frames pooled) or "auto" (default, "zero"). For smooth high-rate data, whose
+        coefficients are near the identity, use "data": with M = 0 the matrix-normal prior,
+        whose spread scales with the small innovation covariance, charges every extra state
+        heavily and merges behaviours that differ only in their fixed point (on the driver
+        testbed, splitting phone from mirror cost ~5000 nats of collapsed log posterior with
+        M = 0 and gained ~2300 with "data"). For behaviours with weak dynamics around distinct
+        means, "data" centres the prior on the pooled persistence and merges them instead (the
+        six-state recovery test: Hamming 0.075 with "data", 0.0 with "zero").
       prior_cov_from: where C comes from (:meth:`emission_prior`): "fixed" (C = I), "data"
         (per-dimension variance of the observed frames), "first_differences" (variance of
         frame-to-frame differences) or "auto" (default: "data" for Gaussian emissions,
@@ -255,7 +258,7 @@ class BPHMMConfig:
         """Resolved ``prior_coef_from``: "zero" or "data" (VAR only)."""
         if self.prior_coef_from != "auto":
             return self.prior_coef_from
-        return "data"
+        return "zero"
 
 
 def pooled_var_fit(y, mask, order, bias):

@@ -95,12 +95,16 @@ class TestbedConfig:
     `wobble_tau_s` and stationary standard deviations `steer_wobble_std` (rad), `hand_wobble_std`
     (hand on the wheel), `away_wobble_std` (right hand off the wheel).
 
-    Why these defaults (measured with `experiments/pipeline.py`'s sampler on 4 x 14000 frames):
-    with a slow wobble (0.5 s) and 0.1 s travel the Gaussian BP-HMM splits the mirror pose into
-    three states and keeps a travel state (10 states, Hamming 0.12), and the BP-AR-HMM merges
-    phone and mirror (its likelihood sees increments, not positions: 7 states, Hamming 0.13).
-    A 0.1 s wobble and 0.05 s travel keep the six behaviours recoverable (Hamming 0.013) with
-    two short-lived transition states left over; slower wobble is one `replace()` away.
+    Why these defaults: the previous sampler (before split-merge and working deaths) could not
+    recover the six behaviours at a slow wobble (0.5 s) and 0.1 s travel, so a 0.1 s wobble and
+    0.05 s travel were chosen. With the current sampler, measured on 4 x 14000 frames (with
+    ``benchmarks/bphmm_posterior_check.py``): at these defaults the Gaussian BP-HMM's posterior
+    prefers splitting every behaviour into wobble phases (a 17-state draw has a collapsed log
+    posterior ~1e5 above the true segmentation's), so the pipeline uses the BP-AR-HMM, whose
+    draws keep the behaviours plus short travel states (Hamming ~0.09 after 60 sweeps); at the
+    slow wobble the BP-AR-HMM draws also beat the truth's posterior and do not match the
+    behaviours (Hamming 0.25-0.48 over two chains). The harder settings remain one `replace()`
+    away.
     """
 
     __test__ = False  # not a pytest test class despite its name

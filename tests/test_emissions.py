@@ -519,3 +519,34 @@ def test_bad_inputs_give_clear_errors():
         em.ar_log_likelihood(ap, y, mask, order=2)
     with pytest.raises(ValueError, match=r"needs T > order"):
         em.ar_stats(y[:, :2], mask[:, :2], z[:, :2], 3, order=2)
+
+
+@pytest.mark.parametrize("family", ["niw", "mniw", "mniw_bias"])
+def test_log_marginal_is_the_candidates_identity(x64, family):
+    """log p(Y) = log p(Y | theta) + log p(theta) - log p(theta | Y) at any theta (Besag)."""
+    rng = np.random.default_rng(3)
+    n, t, d = 2, 30, 3
+    y = jnp.asarray(rng.normal(size=(n, t, d)))
+    mask = jnp.asarray(rng.uniform(size=(n, t)) > 0.1)
+    z = jnp.zeros((n, t), jnp.int32)
+    if family == "niw":
+        prior = em.broadcast_prior(em.default_niw(d, dof=d + 3.0, kappa=0.3), 1)
+        post = em.niw_posterior(prior, em.gaussian_stats(y, mask, z, 1))
+        theta = em.GaussianParams(jnp.asarray(rng.normal(size=(1, d))) * 0.3,
+                                  jnp.eye(d)[None] * 1.3)
+        log_lik = em.gaussian_log_likelihood(theta, y, mask)
+        got = em.niw_log_marginal(prior, em.gaussian_stats(y, mask, z, 1))
+        log_prior, log_post = em.niw_log_prob(theta, prior), em.niw_log_prob(theta, post)
+    else:
+        bias = family == "mniw_bias"
+        prior = em.broadcast_prior(em.default_mniw(d, 1, bias=bias, dof=d + 3.0,
+                                                   col_precision=2.0), 1)
+        stats = em.ar_stats(y, mask, z, 1, order=1, bias=bias)
+        post = em.mniw_posterior(prior, stats)
+        theta = em.ARParams(jnp.asarray(rng.normal(size=(1, d, d + bias))) * 0.2,
+                            jnp.eye(d)[None] * 1.2)
+        log_lik = em.ar_log_likelihood(theta, y, mask, order=1, bias=bias)
+        got = em.mniw_log_marginal(prior, stats)
+        log_prior, log_post = em.mniw_log_prob(theta, prior), em.mniw_log_prob(theta, post)
+    want = jnp.sum(log_lik) + log_prior - log_post
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10)
