@@ -868,15 +868,20 @@ def mniw_log_prob(params: ARParams, mniw: MNIW) -> Array:
 # Marginal likelihoods and plug-in parameters (collapsed moves of the sampler)
 
 
-@jax.jit
-def _niw_log_marginal(prior: NIW, post: NIW) -> Array:
-    """``log p(frames)`` with ``(mean, cov)`` integrated out, from the prior and the posterior."""
-    d = prior.loc.shape[-1]
+def _log_marginal_iw_part(prior, post, d: int) -> Array:
+    """The terms of a conjugate NIW / MNIW log marginal likelihood shared by both families."""
     n = post.dof - prior.dof
     return (-0.5 * n * d * math.log(math.pi)
             + multigammaln(0.5 * post.dof, d) - multigammaln(0.5 * prior.dof, d)
             + 0.5 * prior.dof * _logdet_chol(jnp.linalg.cholesky(prior.scale))
-            - 0.5 * post.dof * _logdet_chol(jnp.linalg.cholesky(post.scale))
+            - 0.5 * post.dof * _logdet_chol(jnp.linalg.cholesky(post.scale)))
+
+
+@jax.jit
+def _niw_log_marginal(prior: NIW, post: NIW) -> Array:
+    """``log p(frames)`` with ``(mean, cov)`` integrated out, from the prior and the posterior."""
+    d = prior.loc.shape[-1]
+    return (_log_marginal_iw_part(prior, post, d)
             + 0.5 * d * (jnp.log(prior.kappa) - jnp.log(post.kappa)))
 
 
@@ -884,11 +889,7 @@ def _niw_log_marginal(prior: NIW, post: NIW) -> Array:
 def _mniw_log_marginal(prior: MNIW, post: MNIW) -> Array:
     """``log p(frames | lags)`` with ``(coef, cov)`` integrated out (prior and posterior)."""
     d = prior.loc.shape[-2]
-    n = post.dof - prior.dof
-    return (-0.5 * n * d * math.log(math.pi)
-            + multigammaln(0.5 * post.dof, d) - multigammaln(0.5 * prior.dof, d)
-            + 0.5 * prior.dof * _logdet_chol(jnp.linalg.cholesky(prior.scale))
-            - 0.5 * post.dof * _logdet_chol(jnp.linalg.cholesky(post.scale))
+    return (_log_marginal_iw_part(prior, post, d)
             + 0.5 * d * (_logdet_chol(jnp.linalg.cholesky(prior.col_precision))
                          - _logdet_chol(jnp.linalg.cholesky(post.col_precision))))
 
