@@ -344,8 +344,10 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf)).astype(jnp.int32)
     k = jnp.where(possible, k, 0)
 
-    window = _window(k_win, i, data, config.birth_window)
-    stats = fam.stats(data.y, window, jnp.zeros_like(data.mask, jnp.int32), 1)
+    y_i, mask_i = data.y[i][None], data.mask[i][None]
+    # Statistics of sequence i's window only: the other sequences would add zeros, N times over.
+    window = _window(k_win, i, data, config.birth_window)[i][None]
+    stats = fam.stats(y_i, window, jnp.zeros_like(mask_i, jnp.int32), 1)
     stats = jax.tree.map(lambda a: a * config.birth_sharpness, stats)
     post = fam.posterior(prior1, stats)
     rho = config.birth_prior_weight
@@ -359,7 +361,6 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
                           jnp.log1p(-rho) + fam.log_prob(theta, post)[0])
 
     ll_i = ll_t[:, i]  # [T, L]
-    y_i, mask_i = data.y[i][None], data.mask[i][None]
     col = fam.log_lik(theta_new, y_i, mask_i)[0, :, 0]
     ll_i_new = ll_i.at[:, k].set(jnp.where(birth, col, ll_i[:, k]))
     f_i_new = f[i].at[k].set(birth)
