@@ -27,6 +27,7 @@ from numpyro.infer import MCMC
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
+from inference import fitted
 from inference import sweep as sw
 from models import emissions as em
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
@@ -94,6 +95,7 @@ class BPHMMGibbs(MCMCKernel):
         self._family = sw.EmissionFamily(config)
         self._param_sites = emission_sites(config)
         self._latent_sites = None
+        self._jitted_init = jax.jit(self._init_state)
 
     @property
     def default_fields(self):
@@ -177,8 +179,18 @@ class BPHMMGibbs(MCMCKernel):
     # -- MCMCKernel API --------------------------------------------------------------------
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        cfg, fam = self.config, self._family
+        # Jitted: run eagerly, the prototype trace and the start dispatch hundreds of small
+        # ops one by one (tens of seconds at 3 x 4000 frames); compiled once, chains reuse it.
         data = self._data(model_args, model_kwargs)
+        if init_params is not None:
+            init_params = {k: jnp.asarray(v) for k, v in init_params.items()}
+        if jnp.ndim(rng_key) == 2:  # chain_method="vectorized": one key per chain
+            return jax.vmap(self._jitted_init, in_axes=(0, None, None))(rng_key, data,
+                                                                       init_params)
+        return self._jitted_init(rng_key, data, init_params)
+
+    def _init_state(self, rng_key, data, init_params):
+        cfg, fam = self.config, self._family
         num_seq, num_frames, dim = data.y.shape
         num_feat = cfg.num_features
         (key_proto, key_num, key_seq, key_start, key_theta, key_z,
@@ -234,7 +246,7 @@ class BPHMMGibbs(MCMCKernel):
                 1.0 + width * num_feat * jnp.eye(num_feat, dtype=dtype),
                 (num_seq, num_feat, num_feat))
         else:
-            values.update({k: jnp.asarray(v) for k, v in init_params.items()})
+            values.update(init_params)
         values["states"] = jnp.zeros((num_seq, num_frames), jnp.int32)
         gs = self._to_sweep(values, data)
         if init_params is None or "states" not in init_params:
@@ -248,6 +260,11 @@ class BPHMMGibbs(MCMCKernel):
 
     def sample(self, state, model_args, model_kwargs):
         data = self._data(model_args, model_kwargs)
+        if jnp.ndim(state.iteration) == 1:  # chain_method="vectorized": a batch of chains
+            return jax.vmap(self._sweep_once, in_axes=(0, None))(state, data)
+        return self._sweep_once(state, data)
+
+    def _sweep_once(self, state, data):
         rng_key, key_sweep = jax.random.split(state.rng_key)
         gs, info = sw.sweep(key_sweep, state.sweep, data, self.config, self._family)
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
@@ -380,7 +397,12 @@ class BPHMMResult:
         (log p(y | z, theta)), "num_active_states", "num_shared_features", "log_likelihood"
         [C, S, N] (forward-algorithm log p(y_i | f_i, eta_i, theta)) and the move counts of
         each sweep (:class:`inference.sweep.SweepInfo` fields).
-      config, mask: the inputs.
+      config, mask: the inputs; data: the training y [N, T, D] (masked frames zeroed), used
+        by :meth:`pointwise_log_likelihood`.
+
+    Using the fit (:mod:`inference.fitted`): :meth:`decode` and :meth:`log_predictive` for new
+    recordings, :meth:`pointwise_log_likelihood` (in :attr:`idata`, for ``az.loo`` /
+    ``az.compare``), :meth:`save` and :meth:`load`.
     """
 
     mcmc: Any
@@ -389,6 +411,7 @@ class BPHMMResult:
     config: BPHMMConfig
     mask: np.ndarray
     max_candidates: int = 50
+    data: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     @cached_property
@@ -402,7 +425,10 @@ class BPHMMResult:
         ``hamming_to_point`` (each draw's distance to :attr:`segmentation`), and per move the
         acceptance rate of the sweep (``<move>_accept_rate``, NaN when the move was not tried)
         and its tries.
-        log_likelihood: ``y``, the forward-algorithm marginal per sequence.
+        log_likelihood: ``y`` [chain, draw, sequence, block], the pointwise log-likelihood of
+        blocks of 100 frames (:meth:`pointwise_log_likelihood`), which ``az.loo`` and
+        ``az.compare`` take; without the training data (a result built by hand), the
+        forward-algorithm marginal of each sequence [chain, draw, sequence].
         """
         import arviz as az
 
@@ -424,12 +450,64 @@ class BPHMMResult:
             with np.errstate(invalid="ignore", divide="ignore"):
                 sample_stats[f"{move}_accept_rate"] = np.where(tries > 0, accepts / tries, np.nan)
             sample_stats[f"{move}_tries"] = tries
+        if self.data is not None:
+            log_lik = self.pointwise_log_likelihood()
+            dims["y"] = ["sequence", "block"]
+        else:
+            log_lik = st["log_likelihood"]
         return az.from_dict(
             posterior=posterior, sample_stats=sample_stats,
-            log_likelihood={"y": st["log_likelihood"]},
+            log_likelihood={"y": log_lik},
             coords={"hyperparameter": ["stickiness", "transition_concentration"]},
             dims={k: v for k, v in dims.items()
                   if k in posterior or k in ("y", "hyper_accept_rate")})
+
+    def pointwise_log_likelihood(self, *, block_frames: int = 100, skip_frames: int = 0,
+                                 score_mask=None) -> np.ndarray:
+        """[C, S, N, B] log p(block | earlier frames of its sequence, draw): the "points" of
+        ``az.loo`` (:func:`inference.fitted.pointwise_log_likelihood` says why blocks)."""
+        if score_mask is not None:
+            return fitted.pointwise_log_likelihood(self, block_frames=block_frames,
+                                                   skip_frames=skip_frames,
+                                                   score_mask=score_mask)
+        key = ("pointwise", block_frames, skip_frames)
+        if key not in self._cache:
+            self._cache[key] = fitted.pointwise_log_likelihood(
+                self, block_frames=block_frames, skip_frames=skip_frames)
+        return self._cache[key]
+
+    def decode(self, y, mask=None, *, max_draws: int = 100) -> fitted.Decoding:
+        """States of new recordings in this fit's labels (:func:`inference.fitted.decode`).
+
+        y: [N, T, D] new sequences; mask: [N, T] bool or None. Returns a
+        :class:`inference.fitted.Decoding` (Viterbi states, label marginals averaged over
+        draws, log predictive per sequence).
+        """
+        return fitted.decode(self, y, mask, max_draws=max_draws)
+
+    def log_predictive(self, y, mask=None, *, skip_frames: int = 0, score_mask=None,
+                       block_frames: int = 100, max_draws: int = 100) -> fitted.LogPredictive:
+        """Held-out log p(y_i | training data) per sequence, per frame and per block, with
+        Monte Carlo standard errors (:func:`inference.fitted.log_predictive`)."""
+        return fitted.log_predictive(self, y, mask, skip_frames=skip_frames,
+                                     score_mask=score_mask, block_frames=block_frames,
+                                     max_draws=max_draws)
+
+    def _predictive_draws(self, max_draws):
+        key = ("predictive", max_draws)
+        if key not in self._cache:
+            self._cache[key] = fitted.predictive_draws(self, max_draws=max_draws)
+        return self._cache[key]
+
+    def save(self, path) -> None:
+        """Write the fit to one netCDF file, atomically (:func:`inference.fitted.save_result`):
+        ``idata`` through arviz, plus what :meth:`decode` and :meth:`load` need, versioned."""
+        fitted.save_result(self, path)
+
+    @staticmethod
+    def load(path) -> BPHMMResult:
+        """Read a fit written by :meth:`save` (a clear error for another format version)."""
+        return fitted.load_result(path)
 
     @cached_property
     def hamming_to_point(self) -> np.ndarray:
@@ -567,7 +645,7 @@ def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: i
         mcmc = make_mcmc(num_warmup, num_samples, thinning)
         mcmc.run(key, y, mask, init_params=init_params)
         samples, stats = _collect(mcmc)
-        return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask))
+        return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y))
 
     total = num_warmup + num_samples
     every = _check_count("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
@@ -608,4 +686,4 @@ def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: i
     if done < total:
         return None
     samples, stats = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *kept)
-    return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask))
+    return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y))

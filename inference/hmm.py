@@ -3,6 +3,7 @@
 Public functions (DESIGN.md, "Public interface"):
 
     forward_filter(log_init, log_trans, log_lik, mask) -> (log_marginal[N], log_filtered[N,T,K])
+    frame_log_marginals(log_init, log_trans, log_lik, mask) -> c[N,T]  (log p(y_t | y_{<t}))
     ffbs(key, log_init, log_trans, log_lik, mask)      -> z[N,T] int32   (posterior path draw)
     viterbi(log_init, log_trans, log_lik, mask)        -> z[N,T] int32   (joint MAP path)
     smoothed_marginals(log_init, log_trans, log_lik, mask) -> p[N,T,K]
@@ -38,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-__all__ = ["ffbs", "forward_filter", "smoothed_marginals", "viterbi"]
+__all__ = ["ffbs", "forward_filter", "frame_log_marginals", "smoothed_marginals", "viterbi"]
 
 # lax.scan unroll factor for the time recursions. With the fused multiply-reduce steps below,
 # unrolling (2-32) measured no faster on a 2-core CPU at N=4, T=14000, K=20, and it multiplies
@@ -111,6 +112,14 @@ def _forward_core(log_init, log_trans, log_lik, mask):
     # accurate than a running sum in the carry.
     log_marginal = jnp.sum(jnp.log(norms) + shift, axis=0)
     return log_marginal, jnp.swapaxes(log_alphas, 0, 1)
+
+
+@jax.jit
+def _frame_core(log_init, log_trans, log_lik, mask):
+    """Unvalidated per-frame log predictive densities c[N,T] (0 at masked frames)."""
+    init, trans, scaled, shift = _prepare(log_init, log_trans, log_lik, mask)
+    _, norms = _forward_scaled(init, trans, scaled)
+    return jnp.swapaxes(jnp.where(jnp.swapaxes(mask, 0, 1), jnp.log(norms) + shift, 0.0), 0, 1)
 
 
 def _draw_index(weights, u, upper):
@@ -338,6 +347,18 @@ def forward_filter(log_init, log_trans, log_lik, mask):
       log_filtered: [N,T,K], log p(z_t = k | observed y_{1..t}).
     """
     return _forward_core(*_validate(log_init, log_trans, log_lik, mask))
+
+
+def frame_log_marginals(log_init, log_trans, log_lik, mask):
+    """Per-frame one-step predictive log densities from the forward pass.
+
+    Args: as in `forward_filter`.
+    Returns: c [N,T] with c[n,t] = log p(y_t | observed y_{<t}) at observed frames and 0 at
+    masked ones, so ``c[:, s:].sum(1)`` is log p(y_{s..T} | y_{<s}) and ``c.sum(1)`` is
+    `forward_filter`'s log_marginal. Sums over blocks of frames give the pointwise
+    log-likelihoods of time-series model comparison.
+    """
+    return _frame_core(*_validate(log_init, log_trans, log_lik, mask))
 
 
 def ffbs(key, log_init, log_trans, log_lik, mask):

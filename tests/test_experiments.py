@@ -117,3 +117,29 @@ def test_pipeline_certificate_brackets_the_true_value(tiny_pipeline):
     if premises:
         assert report["V_f_true_inside_robust_bounds"]
         assert report["loss_upper"] <= report["certified_loss_bound"]
+
+
+def test_model_comparison_ranks_variants_with_standard_errors(tmp_path):
+    from experiments import model_comparison
+
+    names = ("Gaussian L=8", "AR(1) L=8")
+    report = model_comparison.run(scale="tiny", out_dir=tmp_path, only=names)
+    assert (tmp_path / "model_comparison.png").stat().st_size > 0
+    saved = json.loads((tmp_path / "model_comparison.json").read_text())
+    assert sorted(saved["variants"]) == sorted(names)
+    assert sorted(report["heldout_ranking"]) == sorted(names)
+    assert sorted(report["loo_ranking"]) == sorted(names)
+    rows = report["variants"]
+    best = report["heldout_ranking"][0]
+    assert rows[best]["heldout_diff_to_best"] == 0.0
+    for name in names:
+        row = rows[name]
+        assert np.isfinite(row["heldout_log_predictive"]) and row["heldout_log_predictive_se"] > 0
+        assert row["heldout_diff_to_best"] <= 0.0
+        assert 0.0 <= row["hamming_train"] <= 1.0 and 0.0 <= row["hamming_heldout"] <= 1.0
+        assert np.isfinite(row["elpd_loo"]) and row["elpd_loo_se"] > 0
+    other = report["heldout_ranking"][1]
+    assert rows[other]["heldout_diff_se"] > 0
+    # Both variants scored the same frames.
+    np.testing.assert_array_equal(rows[names[0]]["heldout_frames"],
+                                  rows[names[1]]["heldout_frames"])

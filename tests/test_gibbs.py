@@ -13,37 +13,9 @@ import pytest
 from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming, relabel_first_appearance
 from models import emissions as em
 from models.bphmm import BPHMMConfig
+from tests.problems import TINY, six_state_data, tiny_data
 
 REPO = Path(__file__).resolve().parent.parent
-
-# Which of the six behaviours each sequence uses: some shared by all, some unique.
-USAGE = [(0, 1, 2, 3), (0, 1, 4), (0, 2, 5)]
-AR_COEF = np.array([0.2, -0.3, 0.5, 0.0, -0.5, 0.3])
-
-
-def six_state_data(emission, seed=0, num_frames=360, seg=30, dim=3):
-    """Six well-separated states; returns standardised y [3, T, D], true z, and the means."""
-    rng = np.random.default_rng(seed)
-    means = np.array([[4, 0, 0], [-4, 0, 0], [0, 4, 0], [0, -4, 0], [0, 0, 4], [0, 0, -4]],
-                     float)[:, :dim]
-    z = np.zeros((len(USAGE), num_frames), int)
-    y = np.zeros((len(USAGE), num_frames, dim))
-    for i, states in enumerate(USAGE):
-        # Every state of the sequence appears; the rest of the order is random.
-        seq = list(states) + list(rng.choice(states, num_frames // seg - len(states)))
-        rng.shuffle(seq)
-        z[i] = np.repeat(seq, seg)[:num_frames]
-        if emission == "gaussian":
-            y[i] = means[z[i]] + 0.5 * rng.standard_normal((num_frames, dim))
-        else:  # VAR(1) with state-specific dynamics and fixed point m_z
-            prev = means[z[i, 0]]
-            for t in range(num_frames):
-                a = AR_COEF[z[i, t]]
-                prev = a * prev + (1 - a) * means[z[i, t]] + 0.5 * rng.standard_normal(dim)
-                y[i, t] = prev
-    y = (y - y.mean((0, 1))) / y.std((0, 1))
-    return y.astype(np.float32), z
-
 
 @pytest.fixture(scope="module", params=["gaussian", "ar"])
 def recovery(request):
@@ -95,7 +67,7 @@ def test_outputs_and_arviz(recovery):
     # The draws' states are close to the point estimate, and the point is a draw.
     assert idata.sample_stats["hamming_to_point"].min() == 0.0
     assert float(idata.sample_stats["hamming_to_point"].mean()) < 0.05
-    assert idata.log_likelihood["y"].shape == (1, 50, 3)
+    assert idata.log_likelihood["y"].shape == (1, 50, 3, 4)  # 100-frame blocks of 360 frames
     assert np.isfinite(idata.sample_stats["lp"]).all()
     assert res.samples["states"].dtype == np.int8
     summary = az.summary(idata, var_names=["stickiness", "ibp_mass"], kind="stats")
@@ -119,18 +91,6 @@ def test_normalised_hamming():
 
 # ---------------------------------------------------------------------------------------------
 # Determinism and resume (tiny model, shared compiled sizes)
-
-TINY = BPHMMConfig(num_features=4, birth_window=5)
-
-
-def tiny_data():
-    y, z = six_state_data("gaussian", seed=3, num_frames=40, seg=10)
-    mask = np.ones(y.shape[:2], bool)
-    mask[1, 35:] = False  # trailing padding
-    mask[0, 12] = False  # an interior dropout
-    y[0, 12] = np.nan
-    return y[:2], mask[:2]
-
 
 def test_same_seed_and_checkpoint_resume(tmp_path):
     y, mask = tiny_data()
@@ -158,11 +118,29 @@ def test_same_seed_and_checkpoint_resume(tmp_path):
                   progress_bar=False, checkpoint=ckpt)
 
 
+def test_vectorized_chains_match_sequential_chains():
+    """chain_method="vectorized" vmaps the kernel over chains: the same draws as sequential
+    chains (discrete sites exactly, continuous ones up to float32 rounding)."""
+    y, mask = tiny_data()
+    key = jax.random.PRNGKey(4)
+    seq = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, num_chains=2,
+                    progress_bar=False)
+    vec = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, num_chains=2,
+                    chain_method="vectorized", progress_bar=False)
+    for name, value in seq.samples.items():
+        if np.issubdtype(value.dtype, np.floating):
+            np.testing.assert_allclose(vec.samples[name], value, rtol=1e-4, atol=1e-5,
+                                       err_msg=name)
+        else:
+            np.testing.assert_array_equal(vec.samples[name], value, err_msg=name)
+    assert not np.array_equal(vec.samples["states"][0], vec.samples["states"][1])
+
+
 def test_parallel_chains_in_subprocess():
     code = textwrap.dedent("""
         import os, jax, numpy as np
         assert jax.device_count() == 2
-        from tests.test_gibbs import tiny_data, TINY
+        from tests.problems import tiny_data, TINY
         from inference.gibbs import fit_bphmm
         y, mask = tiny_data()
         res = fit_bphmm(jax.random.PRNGKey(1), y, mask, TINY, 2, 4, num_chains=2,

@@ -146,6 +146,23 @@ def test_all_routines_match_enumeration(x64, num_states, num_steps, shared, spar
     assert not np.any(np.isnan(log_filt)) and not np.any(np.isnan(smooth))
 
 
+@pytest.mark.parametrize("shared", [True, False])
+def test_frame_log_marginals_are_prefix_marginal_differences(x64, shared):
+    """c[n, t] = log p(y_{<=t}) - log p(y_{<t}) by enumeration of every prefix; 0 if masked."""
+    rng = np.random.default_rng([7, shared])
+    problem = make_problem(rng, 3, 5, shared, sparse=True)
+    log_init, log_trans, log_lik, mask = problem
+    c = np.asarray(hmm.frame_log_marginals(*[jnp.asarray(a) for a in problem]))
+    for n in range(mask.shape[0]):
+        li, lt = per_seq(log_init, log_trans, n)
+        prefix = [0.0]
+        for t in range(1, mask.shape[1] + 1):
+            prefix.append(brute_force(li, lt, log_lik[n, :t], mask[n, :t])["log_marginal"]
+                          if mask[n, :t].any() else 0.0)
+        np.testing.assert_allclose(c[n], np.diff(prefix), rtol=0, atol=1e-6)
+        assert np.all(c[n][~mask[n]] == 0.0)
+
+
 def test_brute_force_viterbi_definition_matters():
     """The padding rule is not vacuous: a joint argmax over padding would pick another path."""
     log_init = np.log([0.5, 0.5])

@@ -24,7 +24,7 @@ from inference.planning import (
     rollout,
 )
 from models.pomdp import POMDP
-from tests.test_pomdp import random_pomdp, tiger
+from tests.problems import random_pomdp, tiger
 
 
 # ---------------------------------------------------------------------------------------------

@@ -14,21 +14,7 @@ from models.pomdp import (
     product_state_split,
     to_cassandra,
 )
-
-
-def tiger():
-    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    E = np.stack([[[0.85, 0.15], [0.15, 0.85]], np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    R = np.array([[-1.0, -100.0, 10.0], [-1.0, 10.0, -100.0]])
-    return POMDP(T=T, E=E, R=R, b0=[0.5, 0.5], state_names=("tiger-left", "tiger-right"),
-                 action_names=("listen", "open-left", "open-right"),
-                 obs_names=("tiger-left", "tiger-right"))
-
-
-def random_pomdp(rng, S=3, A=2, O=2, action_obs=False):
-    T = rng.dirichlet(np.ones(S), (A, S))
-    E = rng.dirichlet(np.ones(O), (A, S) if action_obs else (S,))
-    return POMDP(T=T, E=E, R=rng.normal(size=(S, A)), b0=rng.dirichlet(np.ones(S)))
+from tests.problems import random_pomdp, tiger
 
 
 def test_properties():
