@@ -13,7 +13,7 @@ another segmentation (misspecification, not mixing); when it scores below, it is
 failure.
 
 Usage: python benchmarks/bphmm_posterior_check.py [--emission gaussian|ar] [--hard]
-       [--sweeps 60] [--frames 14000]
+       [--sweeps 60] [--frames 14000] [--ar-order 1] [--coef-prior zero|data]
 (``--hard``: the slow wobble, ``TestbedConfig(wobble_tau_s=0.5, travel_s=0.1)``.)
 """
 
@@ -50,6 +50,8 @@ def main(argv=None):
     parser.add_argument("--hard", action="store_true")
     parser.add_argument("--sweeps", type=int, default=60)
     parser.add_argument("--frames", type=int, default=14000)
+    parser.add_argument("--ar-order", type=int, default=1)
+    parser.add_argument("--coef-prior", choices=("zero", "data"), default="zero")
     args = parser.parse_args(argv)
 
     testbed = (driving.TestbedConfig(wobble_tau_s=0.5, travel_s=0.1) if args.hard
@@ -58,7 +60,8 @@ def main(argv=None):
     y, _ = standardise(demos.y, demos.mask)
     y = np.where(demos.mask[..., None], y, 0.0).astype(np.float32)
     config = BPHMMConfig(num_features=20, emission=args.emission,
-                         ar_bias=args.emission == "ar")
+                         ar_bias=args.emission == "ar", ar_order=args.ar_order,
+                         prior_coef_from=args.coef_prior)
     fam = sw.EmissionFamily(config)
     data = sw.make_data(fam, jnp.asarray(y), jnp.asarray(demos.mask))
 
@@ -85,6 +88,19 @@ def main(argv=None):
         fam, data, jnp.asarray(f_s), jnp.asarray(z_s)),
         f"states {fit.num_states}, Hamming "
         f"{normalised_hamming(z_true, z_s, demos.mask):.3f}")
+    # Travel frames (the pose moving to the next behaviour) carry the entered behaviour's
+    # label; a model may well give them states of their own.
+    change = np.zeros_like(demos.mask)
+    change[:, 1:] = z_true[:, 1:] != z_true[:, :-1]
+    travel = np.zeros_like(demos.mask)
+    for lag in range(testbed.travel_frames):
+        travel[:, lag:] |= change[:, :demos.mask.shape[1] - lag]
+    settled = demos.mask & ~travel
+    runs = [np.diff(np.flatnonzero(np.diff(np.r_[-1, zs, -1]) != 0)) for zs in z_s]
+    print(f"travel frames {travel[demos.mask].mean():.3f} of observed; Hamming on settled "
+          f"frames {normalised_hamming(z_true, z_s, settled):.3f}; states with >= 1% of "
+          f"frames {int(np.sum(np.bincount(z_s[demos.mask]) >= 0.01 * demos.mask.sum()))}; "
+          f"median run {np.median(np.concatenate(runs)):.0f} frames")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 
 from experiments.common import FIGURES, check_scale, parse_args, save_outputs, use_agg_backend
-from inference.observation import ml_decode, observation_matrix
+from inference.observation import MISSING, ml_decode, observation_matrix
 
 OUTPUTS = ("observation",)
 SETTINGS = {
@@ -49,6 +49,8 @@ def _empirical(key, means, covs, num_frames, config):
     for b, k in enumerate(keys):
         frames = driving.sample_frames(k, b, num_frames, config)
         decoded = np.asarray(ml_decode(frames, means, covs))
+        if np.any(decoded == MISSING):  # settled frames have no dropouts; never count them
+            raise ValueError(f"behaviour {b}: frames that are not finite cannot be decoded")
         rows.append(np.bincount(decoded, minlength=len(means)) / num_frames)
     return np.stack(rows)
 

@@ -67,17 +67,21 @@ STAGES = (
 )
 
 SCALE_SETTINGS = {
-    # emission family, sequences x frames, truncation, sweeps, chains (over-dispersed starts),
-    # MC draws per state, logged epochs, horizon
-    "tiny": dict(emission="ar", num_sequences=2, num_frames=6000, num_features=10,
+    # emission family and VAR order, sequences x frames, truncation, sweeps, chains
+    # (over-dispersed starts), MC draws per state, logged epochs, horizon. VAR(2): the
+    # model_comparison experiment ranks it first on held-out data and PSIS-LOO, with the
+    # lowest Hamming distance (figures/model_comparison.json).
+    "tiny": dict(emission="ar", ar_order=2, num_sequences=2, num_frames=6000, num_features=10,
                  num_warmup=20, num_samples=15, num_chains=2, mc_samples=20_000,
                  truth_samples=20_000, num_epochs=3000, horizon=3, num_beliefs=32),
-    "default": dict(emission="ar", num_sequences=4, num_frames=14000, num_features=20,
-                    num_warmup=200, num_samples=100, num_chains=4, mc_samples=10**6,
-                    truth_samples=200_000, num_epochs=40_000, horizon=8, num_beliefs=128),
-    "paper": dict(emission="ar", num_sequences=4, num_frames=14000, num_features=30,
-                  num_warmup=1000, num_samples=1000, num_chains=4, mc_samples=10**6,
-                  truth_samples=10**6, num_epochs=200_000, horizon=20, num_beliefs=256),
+    "default": dict(emission="ar", ar_order=2, num_sequences=4, num_frames=14000,
+                    num_features=20, num_warmup=200, num_samples=100, num_chains=4,
+                    mc_samples=10**6, truth_samples=200_000, num_epochs=40_000, horizon=8,
+                    num_beliefs=128),
+    "paper": dict(emission="ar", ar_order=2, num_sequences=4, num_frames=14000,
+                  num_features=30, num_warmup=1000, num_samples=1000, num_chains=4,
+                  mc_samples=10**6, truth_samples=10**6, num_epochs=200_000, horizon=20,
+                  num_beliefs=256),
 }
 DELTA = 0.95  # confidence level (the paper's convention)
 
@@ -173,7 +177,7 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo)."""
     import jax
 
-    from inference.observation import ml_decode
+    from inference.observation import MISSING, ml_decode
     from models.driving import sample_frames
 
     K = params.mean.shape[0]
@@ -181,6 +185,9 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     for b, kb in enumerate(jax.random.split(key, num_behaviours)):
         y = standardiser.transform(sample_frames(kb, b, num_samples, config))
         decoded = np.asarray(ml_decode(y, params.mean, params.cov))
+        if np.any(decoded == MISSING):  # settled frames have no dropouts; never count them
+            raise ValueError(f"behaviour {b}: {int(np.sum(decoded == MISSING))} frames are "
+                             f"not finite and cannot be decoded")
         C[b] = np.bincount(decoded, minlength=K) / num_samples
     return C
 
@@ -221,7 +228,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     # 120 Hz markers: VAR coefficients near the identity, so the coefficient prior is centred
     # on the pooled fit (models.bphmm.BPHMMConfig.prior_coef_from explains the measurement).
     bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
-                            ar_bias=s["emission"] == "ar", prior_coef_from="data")
+                            ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
+                            prior_coef_from="data")
     fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
                     num_chains=s["num_chains"], progress_bar=True)
     segmentation = np.asarray(fit.segmentation)

@@ -613,7 +613,13 @@ def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: i
       config: :class:`models.bphmm.BPHMMConfig`.
       num_warmup, num_samples: sweeps discarded / kept per chain.
       num_chains: independent chains; chain_method "sequential", "parallel" (one device per
-        chain, e.g. XLA_FLAGS=--xla_force_host_platform_device_count=2) or "vectorized".
+        chain, e.g. XLA_FLAGS=--xla_force_host_platform_device_count=2) or "vectorized"
+        (the kernel vmapped over chains: the same draws as sequential chains up to float
+        rounding, tested). Cost: numpyro compiles the sweep once per sequential chain (its
+        collection loop is cached by a closure made per chain), once for vectorized chains;
+        but under vmap every branch of the moves' conditionals runs, so a vectorized sweep
+        is slower: measured 58 s against 71 s for 2 chains x 120 sweeps at 3 x 4000 frames
+        (compile-bound), and over 7x slower per chain at 4 chains x 4 x 14000 frames.
       progress_bar: numpyro's progress bar.
       thinning: keep every ``thinning``-th draw (memory: the states cost N*T bytes a draw).
       checkpoint: path; the last state (and the draws so far) is saved there atomically

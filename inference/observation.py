@@ -39,6 +39,7 @@ __all__ = [
     "ObservationMatrix",
     "binomial_interval",
     "gaussian_log_likelihoods",
+    "MISSING",
     "ml_decode",
     "ml_decode_ar",
     "observation_matrix",
@@ -101,9 +102,14 @@ def gaussian_log_likelihoods(y, means, covs):
     return _log_lik_from_residuals(y[..., None, :] - means, inv_chol, half_logdet)
 
 
+# What ml_decode / ml_decode_ar return for a frame (or lag window) that is not finite.
+MISSING = -1
+
+
 @jax.jit
 def _ml_decode(y, means, covs):
-    return jnp.argmax(gaussian_log_likelihoods(y, means, covs), axis=-1).astype(jnp.int32)
+    decoded = jnp.argmax(gaussian_log_likelihoods(y, means, covs), axis=-1).astype(jnp.int32)
+    return jnp.where(jnp.all(jnp.isfinite(y), axis=-1), decoded, MISSING)
 
 
 @jax.jit
@@ -112,7 +118,9 @@ def _ml_decode_ar(y, lags, coefs, offsets, covs):
     # mean_k = sum_j A_{j,k} y_{t-j} + b_k for every state k: [..., K, D]
     pred = jnp.einsum("krij,...rj->...ki", coefs, lags) + offsets
     log_lik = _log_lik_from_residuals(y[..., None, :] - pred, inv_chol, half_logdet)
-    return jnp.argmax(log_lik, axis=-1).astype(jnp.int32)
+    decoded = jnp.argmax(log_lik, axis=-1).astype(jnp.int32)
+    finite = jnp.all(jnp.isfinite(y), axis=-1) & jnp.all(jnp.isfinite(lags), axis=(-2, -1))
+    return jnp.where(finite, decoded, MISSING)
 
 
 def _fast_key(key):
@@ -343,8 +351,8 @@ def _check_mc_options(num_samples, chunk_size, confidence, method, simultaneous,
 def ml_decode(y, means, covs):
     """ML decision rule `argmax_j log N(y; mu_j, Sigma_j)`: `y[..., D]` -> int32 `[...]`.
 
-    `means[K, D]`, `covs[K, D, D]` (SPD). Ties go to the lowest index. NaN frames decode to 0;
-    mask them before use.
+    `means[K, D]`, `covs[K, D, D]` (SPD). Ties go to the lowest index. A frame with a NaN or
+    infinite value decodes to `MISSING` (-1), never to a state: count or mask it explicitly.
     """
     means, covs = _check_params(means, covs)
     y = jnp.asarray(y, dtype=means.dtype)
@@ -421,7 +429,7 @@ def ml_decode_ar(y, lags, coefs, covs, *, offsets=None):
       y: `[..., D]` frames. lags: `[..., r, D]`, `lags[..., j-1, :] = y_{t-j}`.
       coefs: `[K, r, D, D]`, `coefs[k, j-1] = A_{j,k}`. covs: `[K, D, D]` innovation covariances.
       offsets: optional `[K, D]` intercepts `b_k` (default zero).
-    Returns: int32 `[...]`.
+    Returns: int32 `[...]`; `MISSING` (-1) where the frame or one of its lags is not finite.
     """
     coefs, covs, offsets = _check_ar_params(coefs, covs, offsets)
     _, order, dim, _ = coefs.shape

@@ -11,6 +11,7 @@ from scipy import stats
 from inference.observation import (
     binomial_interval,
     gaussian_log_likelihoods,
+    MISSING,
     ml_decode,
     ml_decode_ar,
     observation_matrix,
@@ -56,6 +57,19 @@ def test_ml_rule_is_not_nearest_mean():
     nearest = np.argmin(np.abs(np.asarray(y) - np.asarray(means).T), axis=1)
     np.testing.assert_array_equal(nearest, [1, 1, 0])
     np.testing.assert_array_equal(np.asarray(ml_decode(y, means, covs)), [0, 1, 0])
+
+
+def test_frames_that_are_not_finite_decode_to_missing_not_to_a_state():
+    means = jnp.array([[0.0, 0.0], [3.0, 3.0]])
+    covs = jnp.broadcast_to(jnp.eye(2), (2, 2, 2))
+    y = jnp.array([[0.1, 0.0], [jnp.nan, 3.0], [3.0, jnp.inf], [2.9, 3.1]])
+    np.testing.assert_array_equal(np.asarray(ml_decode(y, means, covs)), [0, MISSING, MISSING, 1])
+    coefs = jnp.zeros((2, 1, 2, 2))
+    lags = jnp.array([[[0.0, 0.0]], [[0.0, 0.0]], [[jnp.nan, 0.0]], [[0.0, 0.0]]])
+    y = y.at[2].set(jnp.array([3.0, 3.0]))
+    got = ml_decode_ar(y, lags, coefs, covs, offsets=means)
+    np.testing.assert_array_equal(np.asarray(got), [0, MISSING, MISSING, 1])
+    assert MISSING == -1
 
 
 def test_ar_decode_reduces_to_gaussian_given_lags():

@@ -1,13 +1,16 @@
-"""The README's "use a fitted model" block runs as written."""
+"""The README's "use a fitted model" block runs as written, in a fresh Python process (as a
+user would run it), from an empty working directory."""
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
-import numpy as np
-
-README = Path(__file__).resolve().parent.parent / "README.md"
+REPO = Path(__file__).resolve().parent.parent
+README = REPO / "README.md"
 
 
 def _block(heading: str) -> str:
@@ -16,13 +19,16 @@ def _block(heading: str) -> str:
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
-def test_use_a_fitted_model_section_runs(tmp_path, monkeypatch, recwarn):
-    code = _block("### Use a fitted model")
-    monkeypatch.chdir(tmp_path)
-    namespace: dict = {}
-    exec(compile(code, "README.md", "exec"), namespace)  # noqa: S102 - the README's own code
+def test_use_a_fitted_model_section_runs(tmp_path):
+    checks = """
+assert decoded.states.shape == (1, 1500) and decoded.states.max() < fit.num_states
+assert np.allclose(decoded.marginals.sum(-1), 1.0, atol=1e-4)
+print("README OK")
+"""
+    script = tmp_path / "readme_block.py"
+    script.write_text(_block("### Use a fitted model") + checks)
+    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=900, check=False,
+                         env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert out.returncode == 0 and "README OK" in out.stdout, out.stderr[-3000:]
     assert (tmp_path / "fit.nc").exists()
-    decoded, fit = namespace["decoded"], namespace["fit"]
-    assert decoded.states.shape == (1, 1500)
-    assert decoded.states.max() < fit.num_states
-    np.testing.assert_allclose(decoded.marginals.sum(-1), 1.0, atol=1e-4)
