@@ -38,7 +38,7 @@ OUTPUTS = ("model_comparison",)
 
 SCALE_SETTINGS = {
     "tiny": dict(num_train=2, num_test=1, num_frames=1500, num_features=(8, 4), num_warmup=10,
-                 num_samples=10, num_chains=2, max_draws=10),
+                 num_samples=10, num_chains=1, max_draws=10),
     "default": dict(num_train=3, num_test=2, num_frames=4000, num_features=(20, 10),
                     num_warmup=80, num_samples=40, num_chains=2, max_draws=40),
     "paper": dict(num_train=4, num_test=4, num_frames=14000, num_features=(20, 10),

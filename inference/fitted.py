@@ -423,8 +423,9 @@ def save_result(result, path) -> None:
     idata = result.idata.copy()
     st = result.stats
     data_vars = {"states": (("chain", "draw", "sequence", "frame"), result.samples["states"]),
-                 "mask": (("sequence", "frame"), np.asarray(result.mask)),
-                 "data": (("sequence", "frame", "dim"), np.asarray(result.data))}
+                 "mask": (("sequence", "frame"), np.asarray(result.mask))}
+    if result.data is not None:  # kept for pointwise_log_likelihood after loading
+        data_vars["data"] = (("sequence", "frame", "dim"), np.asarray(result.data))
     for name, arr in st.items():
         arr = np.asarray(arr)
         dims = ("chain", "draw") + tuple(f"{name}_dim{i}" for i in range(arr.ndim - 2))
@@ -473,4 +474,4 @@ def load_result(path):
              if name.startswith("stat_")}
     return BPHMMResult(None, samples, stats, config, fit["mask"].values.astype(bool),
                        max_candidates=int(fit.attrs["max_candidates"]),
-                       data=fit["data"].values)
+                       data=fit["data"].values if "data" in fit else None)

@@ -16,7 +16,7 @@ import os
 import pickle
 import tempfile
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any, NamedTuple
 
 import jax
@@ -94,8 +94,6 @@ class BPHMMGibbs(MCMCKernel):
         self.model = model
         self._family = sw.EmissionFamily(config)
         self._param_sites = emission_sites(config)
-        self._latent_sites = None
-        self._jitted_init = jax.jit(self._init_state)
 
     @property
     def default_fields(self):
@@ -179,15 +177,23 @@ class BPHMMGibbs(MCMCKernel):
     # -- MCMCKernel API --------------------------------------------------------------------
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        # Jitted: run eagerly, the prototype trace and the start dispatch hundreds of small
-        # ops one by one (tens of seconds at 3 x 4000 frames); compiled once, chains reuse it.
+        # Jitted because, run eagerly, the prototype trace and the start dispatch hundreds of
+        # small ops one at a time (tens of seconds at 3 x 4000 frames). The kernel is a static
+        # argument compared by (config, model), so chains and fits of one model share it.
         data = self._data(model_args, model_kwargs)
         if init_params is not None:
             init_params = {k: jnp.asarray(v) for k, v in init_params.items()}
         if jnp.ndim(rng_key) == 2:  # chain_method="vectorized": one key per chain
-            return jax.vmap(self._jitted_init, in_axes=(0, None, None))(rng_key, data,
-                                                                       init_params)
-        return self._jitted_init(rng_key, data, init_params)
+            return jax.vmap(partial(_jitted_init, self), in_axes=(0, None, None))(
+                rng_key, data, init_params)
+        return _jitted_init(self, rng_key, data, init_params)
+
+    def __eq__(self, other):
+        return type(other) is type(self) and (self.config, self.model) == (other.config,
+                                                                          other.model)
+
+    def __hash__(self):
+        return hash((type(self), self.config, self.model))
 
     def _init_state(self, rng_key, data, init_params):
         cfg, fam = self.config, self._family
@@ -197,10 +203,9 @@ class BPHMMGibbs(MCMCKernel):
          rng_key) = jax.random.split(rng_key, 7)
         proto = handlers.trace(handlers.seed(self.model, key_proto)).get_trace(
             data.y, data.mask, config=cfg)
-        self._latent_sites = tuple(
-            name for name, site in proto.items()
-            if site["type"] == "sample" and not site["is_observed"])
-        values = {name: proto[name]["value"] for name in self._latent_sites}
+        latent_sites = tuple(name for name, site in proto.items()
+                             if site["type"] == "sample" and not site["is_observed"])
+        values = {name: proto[name]["value"] for name in latent_sites}
         dtype = values["feature_weights"].dtype
         values["feature_weights"] = sw.clip_unit(values["feature_weights"])
         values["transition_weights"] = jnp.maximum(values["transition_weights"],
@@ -268,6 +273,9 @@ class BPHMMGibbs(MCMCKernel):
         rng_key, key_sweep = jax.random.split(state.rng_key)
         gs, info = sw.sweep(key_sweep, state.sweep, data, self.config, self._family)
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
+
+
+_jitted_init = jax.jit(BPHMMGibbs._init_state, static_argnums=0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -123,16 +123,17 @@ def test_vectorized_chains_match_sequential_chains():
     chains (discrete sites exactly, continuous ones up to float32 rounding)."""
     y, mask = tiny_data()
     key = jax.random.PRNGKey(4)
-    seq = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, num_chains=2,
-                    progress_bar=False)
     vec = fit_bphmm(key, y, mask, TINY, num_warmup=4, num_samples=8, num_chains=2,
                     chain_method="vectorized", progress_bar=False)
-    for name, value in seq.samples.items():
+    # numpyro gives chain c the key split(key, num_chains)[c]: chain 1 run on its own.
+    one = fit_bphmm(jax.random.split(key, 2)[1], y, mask, TINY, num_warmup=4, num_samples=8,
+                    progress_bar=False)
+    for name, value in one.samples.items():
         if np.issubdtype(value.dtype, np.floating):
-            np.testing.assert_allclose(vec.samples[name], value, rtol=1e-4, atol=1e-5,
+            np.testing.assert_allclose(vec.samples[name][1:], value, rtol=1e-4, atol=1e-5,
                                        err_msg=name)
         else:
-            np.testing.assert_array_equal(vec.samples[name], value, err_msg=name)
+            np.testing.assert_array_equal(vec.samples[name][1:], value, err_msg=name)
     assert not np.array_equal(vec.samples["states"][0], vec.samples["states"][1])
 
 
