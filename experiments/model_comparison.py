@@ -66,7 +66,7 @@ def run_comparison(*, scale: str = "default", seed: int = 0, only=None) -> dict:
     import arviz as az
     import jax
 
-    from inference.fitted import paired_difference
+    from inference.fitted import block_standard_error, paired_difference
     from inference.gibbs import fit_bphmm, normalised_hamming
     from inference.sweep import EmissionFamily
     from models import driving
@@ -122,8 +122,7 @@ def run_comparison(*, scale: str = "default", seed: int = 0, only=None) -> dict:
             "heldout_log_predictive": held.total,
             # Sampling error over held-out blocks (what az.compare reports for its points),
             # and the Monte Carlo error over draws with the draws' effective number.
-            "heldout_log_predictive_se": float(np.sqrt(held.per_block.size)
-                                               * held.per_block.std(ddof=1)),
+            "heldout_log_predictive_se": block_standard_error(held.per_block),
             "heldout_mc_se": held.total_se, "heldout_draws_ess": held.ess,
             "heldout_per_frame": held.total / frames,
             "heldout_per_sequence": held.per_sequence, "heldout_frames": held.num_frames,

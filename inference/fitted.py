@@ -54,9 +54,9 @@ from inference import hmm
 from inference import sweep as sw
 from models.bphmm import BPHMMConfig, emission_sites
 
-__all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws", "decode",
-           "load_result", "log_predictive", "paired_difference", "pointwise_log_likelihood",
-           "predictive_draws", "save_result"]
+__all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
+           "block_standard_error", "decode", "load_result", "log_predictive",
+           "paired_difference", "pointwise_log_likelihood", "predictive_draws", "save_result"]
 
 # Version of the file written by save_result; load_result refuses any other.
 FORMAT_VERSION = 1
@@ -125,8 +125,15 @@ def paired_difference(a: LogPredictive, b: LogPredictive) -> tuple[float, float]
     if a.per_block.shape != b.per_block.shape:
         raise ValueError(f"the two scores cover different blocks: {a.per_block.shape} vs "
                          f"{b.per_block.shape}")
-    diff = (a.per_block - b.per_block).ravel()
-    return float(diff.sum()), float(np.sqrt(diff.size) * diff.std(ddof=1))
+    diff = a.per_block - b.per_block
+    return float(diff.sum()), block_standard_error(diff)
+
+
+def block_standard_error(per_block) -> float:
+    """Standard error of a sum over blocks treated as exchangeable points (as ``az.compare``
+    treats its points): sqrt(#blocks) * sd(block values)."""
+    values = np.ravel(per_block)
+    return float(np.sqrt(values.size) * values.std(ddof=1))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -240,6 +247,12 @@ def _averaged_marginals(fam, draws, y, mask, usable, num_labels):
     return total / draws.active.shape[0]
 
 
+def _check_count(name, value, minimum=0):
+    from inference.gibbs import _check_count as check  # fit_bphmm's integer check
+
+    return check(name, value, minimum)
+
+
 def _prepare(result, y, mask):
     """Validated new data (the same checks and messages as fit_bphmm) and its usable frames."""
     from inference.gibbs import _validate_inputs
@@ -298,8 +311,8 @@ def log_predictive(result, y, mask=None, *, skip_frames: int = 0, score_mask=Non
       block_frames: length of the blocks of ``per_block``.
       max_draws: posterior draws used (evenly spaced over all chains).
     """
-    skip_frames = _nonnegative_int("skip_frames", skip_frames)
-    block_frames = _nonnegative_int("block_frames", block_frames, minimum=1)
+    skip_frames = _check_count("skip_frames", skip_frames)
+    block_frames = _check_count("block_frames", block_frames, minimum=1)
     fam, y, mask, usable = _prepare(result, y, mask)
     scored = usable & (jnp.arange(y.shape[1]) >= skip_frames)[None]
     if score_mask is not None:
@@ -352,8 +365,8 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
     conditioned on, not scored (as in :func:`log_predictive`). ``y``: the training data
     (stored by fit_bphmm; needed again only for a result built by hand).
     """
-    block_frames = _nonnegative_int("block_frames", block_frames, minimum=1)
-    skip_frames = _nonnegative_int("skip_frames", skip_frames)
+    block_frames = _check_count("block_frames", block_frames, minimum=1)
+    skip_frames = _check_count("skip_frames", skip_frames)
     y = result.data if y is None else y
     cfg = result.config
     fam, y, mask, usable = _prepare(result, y, result.mask)
@@ -385,12 +398,6 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
 
     out = np.asarray(all_draws(flat))
     return out.reshape((chains, per_chain) + out.shape[1:])
-
-
-def _nonnegative_int(name, value, minimum=0):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 # ---------------------------------------------------------------------------------------------
