@@ -20,12 +20,15 @@ $(BENCH_STAMP): $(STAMP)
 .PHONY: install test test-slow reproduce reproduce-paper bench lint
 install: $(STAMP)
 
+# Two worker processes, one test file each at a time (files share their fitted models), so
+# the suite uses both cores of the CI machine; TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # Long statistical checks (full Geweke / SBC runs, coverage studies at full size).
 test-slow: $(STAMP)
-	$(PY) -m pytest -m slow
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m slow
 
 reproduce: $(STAMP)
 	$(PY) -m experiments.reproduce
