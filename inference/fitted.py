@@ -52,6 +52,7 @@ from jax.scipy.special import logsumexp
 
 from inference import hmm
 from inference import sweep as sw
+from models.validation import check_int
 from models.bphmm import BPHMMConfig, emission_sites
 
 __all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
@@ -247,22 +248,14 @@ def _averaged_marginals(fam, draws, y, mask, usable, num_labels):
     return total / draws.active.shape[0]
 
 
-def _check_count(name, value, minimum=0):
-    from inference.gibbs import _check_count as check  # fit_bphmm's integer check
-
-    return check(name, value, minimum)
-
-
 def _prepare(result, y, mask):
     """Validated new data (the same checks and messages as fit_bphmm) and its usable frames."""
-    from inference.gibbs import _validate_inputs
-
     dim = result.samples[emission_sites(result.config)[1]].shape[-1]
     y_arr = np.asarray(y)
     if y_arr.ndim == 3 and y_arr.shape[-1] != dim:
         raise ValueError(f"y has {y_arr.shape[-1]} dims per frame but the model was fitted "
                          f"to {dim}")
-    y, mask = _validate_inputs(y, mask, result.config)
+    y, mask = sw.validate_data(y, mask, result.config)
     fam = sw.EmissionFamily(result.config)
     return fam, y, mask, fam.usable(mask)
 
@@ -311,8 +304,8 @@ def log_predictive(result, y, mask=None, *, skip_frames: int = 0, score_mask=Non
       block_frames: length of the blocks of ``per_block``.
       max_draws: posterior draws used (evenly spaced over all chains).
     """
-    skip_frames = _check_count("skip_frames", skip_frames)
-    block_frames = _check_count("block_frames", block_frames, minimum=1)
+    skip_frames = check_int("skip_frames", skip_frames, 0)
+    block_frames = check_int("block_frames", block_frames, 1)
     fam, y, mask, usable = _prepare(result, y, mask)
     scored = usable & (jnp.arange(y.shape[1]) >= skip_frames)[None]
     if score_mask is not None:
@@ -365,8 +358,8 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
     conditioned on, not scored (as in :func:`log_predictive`). ``y``: the training data
     (stored by fit_bphmm; needed again only for a result built by hand).
     """
-    block_frames = _check_count("block_frames", block_frames, minimum=1)
-    skip_frames = _check_count("skip_frames", skip_frames)
+    block_frames = check_int("block_frames", block_frames, 1)
+    skip_frames = check_int("skip_frames", skip_frames, 0)
     y = result.data if y is None else y
     cfg = result.config
     fam, y, mask, usable = _prepare(result, y, result.mask)

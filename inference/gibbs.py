@@ -29,6 +29,7 @@ from numpyro.infer.util import log_density
 
 from inference import fitted
 from inference import sweep as sw
+from models.validation import check_int
 from models import emissions as em
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
 
@@ -334,47 +335,6 @@ def relabel_first_appearance(z, mask=None):
 # fit_bphmm
 
 
-def _validate_inputs(y, mask, config):
-    if not isinstance(config, BPHMMConfig):
-        raise TypeError(f"config must be a BPHMMConfig, got {type(config).__name__}")
-    y = np.asarray(y)
-    if y.ndim != 3:
-        raise ValueError(f"y must have shape [N, T, D] (sequences, frames, dims), got {y.shape}")
-    if not np.issubdtype(y.dtype, np.floating):
-        raise TypeError(f"y must be a floating-point array, got dtype {y.dtype}")
-    num_seq, num_frames, _ = y.shape
-    if min(y.shape) < 1:
-        raise ValueError(f"y must have N, T, D >= 1, got {y.shape}")
-    if mask is None:
-        mask = np.ones((num_seq, num_frames), bool)
-    mask = np.asarray(mask)
-    if mask.shape != (num_seq, num_frames):
-        raise ValueError(f"mask must have shape [N, T] = {(num_seq, num_frames)}, got {mask.shape}")
-    if mask.dtype != np.bool_:
-        raise TypeError(f"mask must be boolean (True = observed frame), got dtype {mask.dtype}")
-    bad = mask & ~np.all(np.isfinite(y), axis=-1)
-    if bad.any():
-        n, t = np.argwhere(bad)[0]
-        raise ValueError(f"y is not finite at an observed frame: sequence {n}, frame {t} "
-                         f"({int(bad.sum())} such frames); mask them out or fix the data")
-    need = config.ar_order + 1 if config.emission == "ar" else 1
-    usable = np.asarray(sw.EmissionFamily(config).usable(jnp.asarray(mask)))
-    for n in range(num_seq):
-        if mask[n].sum() < need or not usable[n].any():
-            what = (f"{need} observed frames (ar_order + 1, with the lags of at least one frame "
-                    f"observed)" if config.emission == "ar" else "one observed frame")
-            raise ValueError(f"sequence {n} has {int(mask[n].sum())} observed frames; "
-                             f"the {config.emission} model needs at least {what}")
-    return jnp.asarray(np.where(mask[..., None], y, 0.0), dtype=jnp.result_type(float)), \
-        jnp.asarray(mask)
-
-
-def _check_count(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _to_numpy(tree):
     return jax.tree.map(np.asarray, tree)
 
@@ -638,11 +598,11 @@ def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: i
       init_params: optional dict of initial site values (default: data-driven start).
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
-    y, mask = _validate_inputs(y, mask, config)
-    num_warmup = _check_count("num_warmup", num_warmup, 0)
-    num_samples = _check_count("num_samples", num_samples, 1)
-    num_chains = _check_count("num_chains", num_chains, 1)
-    thinning = _check_count("thinning", thinning, 1)
+    y, mask = sw.validate_data(y, mask, config)
+    num_warmup = check_int("num_warmup", num_warmup, 0)
+    num_samples = check_int("num_samples", num_samples, 1)
+    num_chains = check_int("num_chains", num_chains, 1)
+    thinning = check_int("thinning", thinning, 1)
     if chain_method not in ("sequential", "parallel", "vectorized"):
         raise ValueError(f"chain_method must be 'sequential', 'parallel' or 'vectorized', "
                          f"got {chain_method!r}")
@@ -662,7 +622,7 @@ def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: i
         return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y))
 
     total = num_warmup + num_samples
-    every = _check_count("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
+    every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
     run_id = {"config": config, "shape": tuple(y.shape), "num_warmup": num_warmup,
               "num_samples": num_samples, "num_chains": num_chains, "thinning": thinning,
               "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(

@@ -39,6 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from models.validation import is_concrete
+
 __all__ = ["ffbs", "forward_filter", "frame_log_marginals", "smoothed_marginals", "viterbi"]
 
 # lax.scan unroll factor for the time recursions. With the fused multiply-reduce steps below,
@@ -253,10 +255,6 @@ def _smoothed_core(log_init, log_trans, log_lik, mask):
 # ---------------------------------------------------------------------------------------------
 
 
-def _is_concrete(*arrays) -> bool:
-    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
-
-
 @jax.jit
 def _first_bad_frame(log_lik, mask):
     """(any, flat n * T + t index of the first) observed frame with a NaN or +inf log_lik.
@@ -310,7 +308,7 @@ def _validate(log_init, log_trans, log_lik, mask):
         if not jnp.issubdtype(arr.dtype, jnp.floating):
             raise TypeError(f"{name} must be a floating array, got dtype {arr.dtype}")
 
-    if _is_concrete(log_init, log_trans, log_lik, mask):
+    if is_concrete(log_init, log_trans, log_lik, mask):
         mask_np = np.asarray(mask)
         empty = np.flatnonzero(~mask_np.any(axis=1))
         if empty.size:

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from models.pomdp import product_state_index, product_state_split
+from models.validation import check_int, check_shape
 
 __all__ = [
     "BOUNDS",
@@ -93,12 +94,6 @@ def _check_unit_interval(value, name):
     return arr
 
 
-def _check_positive_int(value, name, minimum=1):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _log_two_pow_minus_two(num_next_states):
     """ln(2^S - 2) = ln 2 + ln(2^(S-1) - 1), stable for large S."""
     x = (num_next_states - 1) * math.log(2.0)
@@ -114,11 +109,11 @@ def bound_constant(delta, bound="paper", *, num_next_states=None, num_pairs=None
     if bound in ("hoeffding_row", "hoeffding_model") or bound in L1_BOUNDS:
         if num_next_states is None:
             raise ValueError(f"bound={bound!r} needs num_next_states (entries per row)")
-        num_next_states = _check_positive_int(num_next_states, "num_next_states")
+        num_next_states = check_int("num_next_states", num_next_states, 1)
     if bound in ("hoeffding_model", "l1_model"):
         if num_pairs is None:
             raise ValueError(f"bound={bound!r} needs num_pairs (rows covered by the claim)")
-        num_pairs = _check_positive_int(num_pairs, "num_pairs")
+        num_pairs = check_int("num_pairs", num_pairs, 1)
     if bound == "paper":
         return 2.0 * (math.log(2.0) - log_fail)
     if bound == "hoeffding":
@@ -173,7 +168,7 @@ def _check_counts(counts, name):
     if arr.dtype == bool or not (
         np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
     ):
-        raise ValueError(f"{name} must be numeric counts, got dtype {arr.dtype}")
+        raise TypeError(f"{name} must be numeric counts, got dtype {arr.dtype}")
     if np.issubdtype(arr.dtype, np.floating):
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{name} must be finite")
@@ -219,8 +214,8 @@ def count_transitions(states, actions, num_states, num_actions, mask=None):
     Returns:
       int32 `[A, S, S]` counts (`counts[a, s, s']` = number of s -a-> s' transitions).
     """
-    num_states = _check_positive_int(num_states, "num_states")
-    num_actions = _check_positive_int(num_actions, "num_actions")
+    num_states = check_int("num_states", num_states, 1)
+    num_actions = check_int("num_actions", num_actions, 1)
     states = np.asarray(states)
     actions = np.asarray(actions)
     if states.ndim == 1:
@@ -240,13 +235,13 @@ def count_transitions(states, actions, num_states, num_actions, mask=None):
         )
     for name, arr in (("states", states), ("actions", actions)):
         if not np.issubdtype(arr.dtype, np.integer):
-            raise ValueError(f"{name} must be integers, got dtype {arr.dtype}")
+            raise TypeError(f"{name} must be integers, got dtype {arr.dtype}")
     if mask is None:
         mask = np.ones((num_seq, length), dtype=bool)
     mask = np.asarray(mask)
-    if mask.dtype != bool or mask.shape != (num_seq, length):
-        raise ValueError(f"mask must be bool [N, T] = {(num_seq, length)}, got {mask.dtype} "
-                         f"{mask.shape}")
+    if mask.dtype != bool:
+        raise TypeError(f"mask must be bool (True = observed), got dtype {mask.dtype}")
+    check_shape("mask", mask, (num_seq, length), "N T")
     used_state = mask
     _check_range(states, used_state, num_states, "states", "num_states")
     valid = mask[:, :-1] & mask[:, 1:]
@@ -323,7 +318,7 @@ def _check_problem(counts, horizon, reward_max, delta):
     counts = _check_counts(counts, "counts")
     if counts.ndim != 3 or counts.shape[1] != counts.shape[2]:
         raise ValueError(f"counts must have shape [A, S, S], got {counts.shape}")
-    horizon = _check_positive_int(horizon, "horizon")
+    horizon = check_int("horizon", horizon, 1)
     reward_max = float(reward_max)
     if not (reward_max > 0 and math.isfinite(reward_max)):
         raise ValueError(f"reward_max must be positive and finite, got {reward_max}")

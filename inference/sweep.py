@@ -40,6 +40,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 from jax.scipy.special import betaln, gammaln
 
@@ -60,6 +61,7 @@ __all__ = [
     "transition_log_marginal",
     "update_features",
     "update_hyper",
+    "validate_data",
 ]
 
 # Unrolling the time scan gave no speed-up on a 2-core CPU (N=4, T=14000, L=20) but
@@ -597,3 +599,44 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
     return refresh(new, data, fam), info
+
+
+def validate_data(y, mask, config):
+    """Checked `(y, mask)` for `fit_bphmm` and the fitted-model methods (same messages).
+
+    Returns y as a float array with masked frames zeroed, and mask as bool. Raises TypeError
+    for a wrong config, y dtype or mask dtype, ValueError naming the sequence and frame for
+    anything else.
+    """
+    if not isinstance(config, BPHMMConfig):
+        raise TypeError(f"config must be a BPHMMConfig, got {type(config).__name__}")
+    y = np.asarray(y)
+    if y.ndim != 3:
+        raise ValueError(f"y must have shape [N, T, D] (sequences, frames, dims), got {y.shape}")
+    if not np.issubdtype(y.dtype, np.floating):
+        raise TypeError(f"y must be a floating-point array, got dtype {y.dtype}")
+    num_seq, num_frames, _ = y.shape
+    if min(y.shape) < 1:
+        raise ValueError(f"y must have N, T, D >= 1, got {y.shape}")
+    if mask is None:
+        mask = np.ones((num_seq, num_frames), bool)
+    mask = np.asarray(mask)
+    if mask.shape != (num_seq, num_frames):
+        raise ValueError(f"mask must have shape [N, T] = {(num_seq, num_frames)}, got {mask.shape}")
+    if mask.dtype != np.bool_:
+        raise TypeError(f"mask must be boolean (True = observed frame), got dtype {mask.dtype}")
+    bad = mask & ~np.all(np.isfinite(y), axis=-1)
+    if bad.any():
+        n, t = np.argwhere(bad)[0]
+        raise ValueError(f"y is not finite at an observed frame: sequence {n}, frame {t} "
+                         f"({int(bad.sum())} such frames); mask them out or fix the data")
+    need = config.ar_order + 1 if config.emission == "ar" else 1
+    usable = np.asarray(EmissionFamily(config).usable(jnp.asarray(mask)))
+    for n in range(num_seq):
+        if mask[n].sum() < need or not usable[n].any():
+            what = (f"{need} observed frames (ar_order + 1, with the lags of at least one frame "
+                    f"observed)" if config.emission == "ar" else "one observed frame")
+            raise ValueError(f"sequence {n} has {int(mask[n].sum())} observed frames; "
+                             f"the {config.emission} model needs at least {what}")
+    return jnp.asarray(np.where(mask[..., None], y, 0.0), dtype=jnp.result_type(float)), \
+        jnp.asarray(mask)

@@ -28,6 +28,8 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from models.validation import check_finite, check_stochastic, is_concrete
+
 # Rows of stochastic matrices must sum to one within this tolerance (float32 sums of ~100
 # entries drift by ~1e-6; looser than that would hide real errors).
 ROW_SUM_TOL = 1e-5
@@ -42,29 +44,6 @@ __all__ = [
     "product_state_split",
     "to_cassandra",
 ]
-
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _check_stochastic(name: str, arr: np.ndarray, axis_names: Sequence[str], tol: float) -> None:
-    """Nonnegative, finite, last axis summing to one; the message names the offending row."""
-    if not np.all(np.isfinite(arr)):
-        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-        raise ValueError(f"{name} has a non-finite entry at {name}{list(idx)} = {arr[idx]}")
-    if np.any(arr < 0):
-        idx = tuple(int(i) for i in np.argwhere(arr < 0)[0])
-        raise ValueError(f"{name} has a negative probability at {name}{list(idx)} = {arr[idx]}")
-    sums = arr.sum(axis=-1)
-    bad = np.abs(sums - 1.0) > tol
-    if np.any(bad):
-        idx = tuple(int(i) for i in np.argwhere(bad)[0])
-        where = ", ".join(f"{n}={i}" for n, i in zip(axis_names, idx))
-        raise ValueError(
-            f"{name} rows must sum to one (tolerance {tol:g}): row {where} sums to "
-            f"{float(sums[idx]):.12g}"
-        )
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # arrays: equality by identity
@@ -101,7 +80,7 @@ class POMDP:
             value = getattr(self, field)
             if value is not None:
                 object.__setattr__(self, field, tuple(str(v) for v in value))
-        if all(_is_concrete(getattr(self, f)) for f in ("T", "E", "R", "b0")):
+        if is_concrete(*(getattr(self, f) for f in ("T", "E", "R", "b0"))):
             self.validate()
 
     # -- validation -----------------------------------------------------------------------
@@ -127,12 +106,10 @@ class POMDP:
             raise ValueError(f"R must have shape [S={S}, A={A}], got {R.shape}")
         if b0.shape != (S,):
             raise ValueError(f"b0 must have shape [S={S}], got {b0.shape}")
-        if not np.all(np.isfinite(R)):
-            idx = tuple(int(i) for i in np.argwhere(~np.isfinite(R))[0])
-            raise ValueError(f"R has a non-finite entry at R{list(idx)} = {R[idx]}")
-        _check_stochastic("T", T, ("a", "s"), tol)
-        _check_stochastic("E", E, ("a", "s") if E.ndim == 3 else ("s",), tol)
-        _check_stochastic("b0", b0[None], ("row",), tol)
+        check_finite("R", R)
+        check_stochastic("T", T, ("a", "s"), tol)
+        check_stochastic("E", E, ("a", "s") if E.ndim == 3 else ("s",), tol)
+        check_stochastic("b0", b0[None], ("row",), tol)
         for field, n in (("state_names", S), ("action_names", A), ("obs_names", E.shape[-1])):
             names = getattr(self, field)
             if names is not None:

@@ -143,7 +143,9 @@ def test_count_transitions_interior_gap_breaks_chain():
     ],
 )
 def test_count_transitions_errors(states, actions, mask, match):
-    with pytest.raises(ValueError, match=match):
+    # A wrong dtype is a TypeError, a wrong value or shape a ValueError (models/validation.py).
+    expected = TypeError if match.endswith(("bool", "integers")) else ValueError
+    with pytest.raises(expected, match=match):
         count_transitions(states, actions, 3, 2, mask)
 
 
