@@ -53,7 +53,7 @@ STAGES = (
     {"title": "State discovery: BP-HMM, Gibbs under numpyro MCMC",
      "function": "inference.gibbs.fit_bphmm", "output": "number of states, theta_z, segmentation"},
     {"title": "Labelling learned states (Hungarian / editable mapping file)",
-     "function": "experiments.pipeline.label_states", "output": "state -> behaviour"},
+     "function": "inference.segmentation.label_states", "output": "state -> behaviour"},
     {"title": "Observation function: ML rule + Monte Carlo",
      "function": "inference.observation.observation_matrix", "output": "E(o|s) with intervals"},
     {"title": "Transitions on S_D x S_R x S_E with actions",
@@ -92,41 +92,6 @@ def _stage(name: str, t0: list) -> None:
     t0[0] = now
 
 
-def label_states(segmentation, truth, mask, num_learned, num_true):
-    """Learned state -> behaviour by the Hungarian method on frame overlap.
-
-    Learned states left unmatched (when there are more learned states than behaviours) take the
-    behaviour they overlap most. Returns int[num_learned].
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    overlap = np.zeros((num_learned, num_true))
-    np.add.at(overlap, (segmentation[mask], truth[mask]), 1)
-    rows, cols = linear_sum_assignment(-overlap)
-    labels = overlap.argmax(axis=1)
-    labels[rows] = cols
-    return labels
-
-
-def mean_dwell(segmentation, mask, num_states) -> np.ndarray:
-    """Mean run length of each state over the observed frames of z[N, T]; 0 for unused states.
-
-    Runs are counted on each sequence's observed frames only, so imputed values at dropouts
-    and padding never count, and a dropout inside a run does not split it.
-    """
-    total = np.zeros(num_states)
-    runs = np.zeros(num_states)
-    for z_seq, m_seq in zip(np.asarray(segmentation), np.asarray(mask)):
-        z = z_seq[m_seq]
-        if z.size == 0:
-            continue
-        starts = np.flatnonzero(np.r_[True, z[1:] != z[:-1]])
-        lengths = np.diff(np.r_[starts, z.size])
-        np.add.at(total, z[starts], lengths)
-        np.add.at(runs, z[starts], 1)
-    return np.where(runs > 0, total / np.maximum(runs, 1), 0.0)
-
-
 def load_labels(path: Path, state_ids, behaviours) -> np.ndarray:
     """Read a {learned state: behaviour name} mapping (written by a run, or edited by hand).
 
@@ -162,17 +127,6 @@ def state_gaussians(y, mask, segmentation, state_ids):
     return GaussianParams(np.asarray(means), np.asarray(covs))
 
 
-def decode_epochs(frames, mask, params, standardiser):
-    """Behaviour of each epoch: the learned state maximising the summed frame log-likelihood."""
-    import jax.numpy as jnp
-
-    from models.emissions import gaussian_log_likelihood
-
-    y = standardiser.transform(frames)
-    ll = gaussian_log_likelihood(params, jnp.asarray(y), jnp.asarray(mask))  # [E, F, K]
-    return np.asarray(jnp.argmax(ll.sum(axis=1), axis=-1)).astype(np.int32)
-
-
 def measured_confusion(key, params, standardiser, num_behaviours, num_samples, config):
     """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo)."""
     import jax
@@ -192,26 +146,19 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     return C
 
 
-def true_transitions_on_learned_space(T, labels, num_lanes, num_env=2):
-    """T of the testbed re-indexed by the learned product space (one-to-one labelling)."""
-    K = len(labels)
-    d, lane, env = np.unravel_index(np.arange(K * num_lanes * num_env), (K, num_lanes, num_env))
-    true_index = (labels[d] * num_lanes + lane) * num_env + env
-    return T[:, true_index][:, :, true_index]
-
-
 def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
                  out_dir: Path = FIGURES) -> tuple[dict, dict]:
     """Run every stage; return (report, extras), extras holding what the figures need."""
     import jax
 
     from inference import pac, planning, robust
-    from inference.gibbs import fit_bphmm, normalised_hamming
+    from inference.gibbs import fit_bphmm
     from inference.observation import observation_matrix
+    from inference.segmentation import decode_epochs, label_states, mean_dwell, normalised_hamming
     from models import driving
     from models.bphmm import BPHMMConfig
     from models.emissions import GaussianParams
-    from models.pomdp import POMDP, product_observation
+    from models.pomdp import POMDP, product_observation, relabel_product_states
     from models.recordings import standardise
 
     s = SCALE_SETTINGS[check_scale(scale)]
@@ -286,7 +233,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     _stage("observation function", t0)
 
     log = driving.interaction_log(keys["log"], config, s["num_epochs"])
-    decoded = decode_epochs(log.frames, log.mask, params, standardiser)
+    decoded = decode_epochs(standardiser.transform(log.frames), log.mask, params)
     nl, ne, na = config.num_lanes, 2, len(driving.ACTIONS)
     S = K * nl * ne
     states = pac.product_index(decoded, log.lane, log.front, nl, ne)
@@ -367,7 +314,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     report["certificate_premises_hold"] = False
     report["loss_within_certified_bound"] = bool(report["loss_upper"] <= report["certified_loss_bound"])
     if one_to_one:
-        T_true_l = true_transitions_on_learned_space(truth.T, labels, nl, ne)
+        T_true_l = relabel_product_states(truth.T, labels, nl, ne)
         visited = ~estimate.unvisited
         err = np.append(np.abs(estimate.T_hat - T_true_l)[visited], 0.0)
         inside = (T_true_l >= T_lo - 1e-12) & (T_true_l <= T_hi + 1e-12)
@@ -520,7 +467,7 @@ def print_table(report) -> None:
 def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         labels_path: Path | None = None) -> dict:
     use_agg_backend()
-    from inference.gibbs import normalised_hamming
+    from inference.segmentation import normalised_hamming
     from models.driving import BEHAVIOURS
 
     report, extras = run_pipeline(scale=scale, seed=seed, labels_path=labels_path,

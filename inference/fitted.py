@@ -52,6 +52,7 @@ from jax.scipy.special import logsumexp
 
 from inference import hmm
 from inference import sweep as sw
+from inference.segmentation import match_labels
 from models.validation import check_int
 from models.bphmm import BPHMMConfig, emission_sites
 
@@ -150,20 +151,6 @@ def _draw_indices(num_flat: int, point: int, max_draws: int) -> np.ndarray:
     return np.unique(picked)
 
 
-def _label_map(z, point_labels, mask, num_feat):
-    """Hungarian match of a draw's features to the point segmentation's labels (frames)."""
-    from scipy.optimize import linear_sum_assignment
-
-    num_labels = int(point_labels[mask].max()) + 1
-    conf = np.zeros((num_feat, num_labels), np.int64)
-    np.add.at(conf, (z[mask], point_labels[mask]), 1)
-    rows, cols = linear_sum_assignment(-conf)
-    out = np.full(num_feat, -1, np.int32)
-    keep = conf[rows, cols] > 0
-    out[rows[keep]] = cols[keep]
-    return out
-
-
 def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
     """The plug-in HMMs of at most ``max_draws`` evenly spaced draws of a fit (all chains)."""
     cfg = result.config
@@ -200,7 +187,7 @@ def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
             log_trans.append(np.log(weights / weights.sum(-1, keepdims=True)))
             log_init.append(np.log(on / on.sum()))
         active.append(on)
-        label_map.append(_label_map(z, point_labels, mask, num_feat))
+        label_map.append(match_labels(z, point_labels, mask, num_feat))
     emission = tuple(site(name) for name in emission_sites(cfg))
     return PredictiveDraws(emission, np.stack(log_init), np.stack(log_trans), np.stack(active),
                            np.stack(label_map), int(np.flatnonzero(picked == point)[0]))

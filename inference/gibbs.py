@@ -29,6 +29,7 @@ from numpyro.infer.util import log_density
 
 from inference import fitted
 from inference import sweep as sw
+from inference.segmentation import normalised_hamming, relabel_first_appearance
 from models.validation import check_int
 from models import emissions as em
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
@@ -281,54 +282,6 @@ _jitted_init = jax.jit(BPHMMGibbs._init_state, static_argnums=0)
 
 # ---------------------------------------------------------------------------------------------
 # Metrics and relabelling
-
-
-def normalised_hamming(z_true, z_est, mask=None) -> float:
-    """Normalised Hamming distance after optimal one-to-one label matching (Hungarian).
-
-    Args: z_true, z_est int [N, T] (or any matching shapes); mask bool of the same shape
-    (frames to score; default all). Labels of either side left without a partner count as
-    errors. Returns a float in [0, 1].
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    a = np.asarray(z_true).astype(np.int64)
-    b = np.asarray(z_est).astype(np.int64)
-    if a.shape != b.shape:
-        raise ValueError(f"z_true {a.shape} and z_est {b.shape} must have the same shape")
-    m = np.ones(a.shape, bool) if mask is None else np.asarray(mask, bool)
-    if m.shape != a.shape:
-        raise ValueError(f"mask {m.shape} must have the shape of z {a.shape}")
-    a, b = a[m], b[m]
-    if a.size == 0:
-        raise ValueError("normalised_hamming: no frame to score (mask is all False)")
-    if a.min() < 0 or b.min() < 0:
-        raise ValueError("labels must be non-negative integers")
-    _, a = np.unique(a, return_inverse=True)
-    _, b = np.unique(b, return_inverse=True)
-    conf = np.zeros((a.max() + 1, b.max() + 1), np.int64)
-    np.add.at(conf, (a, b), 1)
-    rows, cols = linear_sum_assignment(-conf)
-    return float(1.0 - conf[rows, cols].sum() / a.size)
-
-
-def relabel_first_appearance(z, mask=None):
-    """Relabel states 0..K-1 in order of first appearance (sequence by sequence, frame order).
-
-    Observed frames (mask True) are scanned first; labels seen only at masked frames follow.
-    Returns (relabelled z [same shape], original labels [K] in the new order).
-    """
-    z = np.asarray(z)
-    m = np.ones(z.shape, bool) if mask is None else np.asarray(mask, bool)
-    order = []
-    for values in (z[m], z[~m]):
-        _, first = np.unique(values, return_index=True)
-        for lab in values[np.sort(first)]:
-            if lab not in order:
-                order.append(lab)
-    lookup = {lab: new for new, lab in enumerate(order)}
-    out = np.vectorize(lookup.get, otypes=[np.int32])(z) if z.size else z.astype(np.int32)
-    return out, np.asarray(order, dtype=np.int64)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ __all__ = [
     "product_space_names",
     "product_state_index",
     "product_state_split",
+    "relabel_product_states",
     "to_cassandra",
 ]
 
@@ -180,6 +181,20 @@ def product_state_split(s, num_lanes: int, num_env: int):
     lane = (s // num_env) % num_lanes
     d = s // (num_env * num_lanes)
     return d, lane, env
+
+
+def relabel_product_states(T, labels, num_lanes: int, num_env: int):
+    """`T[A, S, S]` re-indexed to a product space whose driver index d means `labels[d]`.
+
+    Used to compare a learned model (driver states = learned states) with the true one (driver
+    states = behaviours): entry `[a, s, s']` of the result is `T[a, f(s), f(s')]` with
+    `f(d, lane, env) = (labels[d], lane, env)`.
+    """
+    labels = np.asarray(labels)
+    d, lane, env = product_state_split(np.arange(len(labels) * num_lanes * num_env), num_lanes,
+                                       num_env)
+    index = product_state_index(labels[d], lane, env, num_lanes, num_env)
+    return T[:, index][:, :, index]
 
 
 def product_space_names(driver_names: Sequence[str], lane_names, env_names) -> tuple:

@@ -65,16 +65,6 @@ def test_labels_file_round_trip_and_errors(tmp_path):
         pipeline.load_labels(path, [0], behaviours)
 
 
-def test_mean_dwell_counts_observed_frames_only():
-    z = np.array([[0, 0, 0, 1, 0, 0, 2, 2]])
-    mask = np.ones_like(z, bool)
-    np.testing.assert_allclose(pipeline.mean_dwell(z, mask, 4), [2.5, 1.0, 2.0, 0.0])
-    # A dropout imputed as state 3 neither counts nor splits the run of 0s around it.
-    z = np.array([[0, 0, 3, 0, 2, 2, 5, 5]])
-    mask = np.array([[1, 1, 0, 1, 1, 1, 0, 0]], bool)
-    np.testing.assert_allclose(pipeline.mean_dwell(z, mask, 6), [3.0, 0, 2.0, 0, 0, 0])
-
-
 @pytest.fixture(scope="module")
 def tiny_pipeline(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
