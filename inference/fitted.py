@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
+from jaxtyping import ArrayLike, Bool, Float
 
 from inference import hmm
 from inference import sweep as sw
@@ -275,7 +276,8 @@ def _log_mean_exp_with_se(scores):
     return np.asarray(est), se, w.sum(0) ** 2 / np.sum(w ** 2, 0)
 
 
-def log_predictive(result, y, mask=None, *, skip_frames: int = 0, score_mask=None,
+def log_predictive(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None = None,
+                   *, skip_frames: int = 0, score_mask: Bool[ArrayLike, "N T"] | None = None,
                    block_frames: int = 100, max_draws: int = 100,
                    draws: PredictiveDraws | None = None) -> LogPredictive:
     """Held-out log predictive density of new sequences (see the module docstring).
@@ -316,7 +318,8 @@ def log_predictive(result, y, mask=None, *, skip_frames: int = 0, score_mask=Non
                          float(np.sqrt(np.sum(se ** 2))), per_block)
 
 
-def decode(result, y, mask=None, *, max_draws: int = 100,
+def decode(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None = None, *,
+           max_draws: int = 100,
            draws: PredictiveDraws | None = None) -> Decoding:
     """States of new sequences under a fit, in the training labels (module docstring)."""
     fam, y, mask, usable = _prepare(result, y, mask)
@@ -337,7 +340,9 @@ def decode(result, y, mask=None, *, max_draws: int = 100,
 
 
 def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: int = 0,
-                             score_mask=None, y=None) -> np.ndarray:
+                             score_mask: Bool[ArrayLike, "N T"] | None = None,
+                             y: Float[ArrayLike, "N T D"] | None = None,
+                             ) -> Float[np.ndarray, "C S N B"]:
     """[C, S, N, B] log p(y_block | earlier frames, f_i, eta_i, theta) of every draw.
 
     Blocks are ``block_frames`` frames long (the last one may be shorter); frames before

@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import ArrayLike, Bool, Float, PRNGKeyArray
 from numpyro import handlers
 from numpyro.infer import MCMC
 from numpyro.infer.mcmc import MCMCKernel
@@ -520,7 +521,8 @@ def _collect(mcmc):
     return samples, stats
 
 
-def fit_bphmm(key, y, mask, config: BPHMMConfig, num_warmup: int, num_samples: int,
+def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None,
+              config: BPHMMConfig, num_warmup: int, num_samples: int,
               num_chains: int = 1, *, chain_method: str = "sequential",
               progress_bar: bool = True, thinning: int = 1, checkpoint=None,
               checkpoint_every: int | None = None, stop_after: int | None = None,

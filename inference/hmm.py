@@ -1,6 +1,6 @@
 """Exact HMM message passing, batched over sequences with a padding mask.
 
-Public functions (DESIGN.md, "Public interface"):
+Public functions (the README lists the public interface):
 
     forward_filter(log_init, log_trans, log_lik, mask) -> (log_marginal[N], log_filtered[N,T,K])
     frame_log_marginals(log_init, log_trans, log_lik, mask) -> c[N,T]  (log p(y_t | y_{<t}))
@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from models.validation import is_concrete
 
@@ -331,7 +332,10 @@ def _validate(log_init, log_trans, log_lik, mask):
 # ---------------------------------------------------------------------------------------------
 
 
-def forward_filter(log_init, log_trans, log_lik, mask):
+def forward_filter(log_init: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+                   log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N K K"],
+                   log_lik: Float[ArrayLike, "N T K"], mask: Bool[ArrayLike, "N T"],
+) -> tuple[Float[Array, " N"], Float[Array, "N T K"]]:
     """Forward algorithm.
 
     Args:
@@ -347,7 +351,10 @@ def forward_filter(log_init, log_trans, log_lik, mask):
     return _forward_core(*_validate(log_init, log_trans, log_lik, mask))
 
 
-def frame_log_marginals(log_init, log_trans, log_lik, mask):
+def frame_log_marginals(log_init: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+                        log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N K K"],
+                        log_lik: Float[ArrayLike, "N T K"], mask: Bool[ArrayLike, "N T"],
+) -> Float[Array, "N T"]:
     """Per-frame one-step predictive log densities from the forward pass.
 
     Args: as in `forward_filter`.
@@ -359,7 +366,10 @@ def frame_log_marginals(log_init, log_trans, log_lik, mask):
     return _frame_core(*_validate(log_init, log_trans, log_lik, mask))
 
 
-def ffbs(key, log_init, log_trans, log_lik, mask):
+def ffbs(key: PRNGKeyArray, log_init: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+         log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N K K"],
+         log_lik: Float[ArrayLike, "N T K"], mask: Bool[ArrayLike, "N T"],
+) -> Int[Array, "N T"]:
     """Forward filtering, backward sampling: one exact posterior draw of each state path.
 
     Args: `key` a PRNG key; the rest as in `forward_filter`.
@@ -368,7 +378,10 @@ def ffbs(key, log_init, log_trans, log_lik, mask):
     return _ffbs_core(key, *_validate(log_init, log_trans, log_lik, mask))
 
 
-def viterbi(log_init, log_trans, log_lik, mask):
+def viterbi(log_init: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+            log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N K K"],
+            log_lik: Float[ArrayLike, "N T K"], mask: Bool[ArrayLike, "N T"],
+) -> Int[Array, "N T"]:
     """Most probable state path.
 
     The joint argmax over each sequence's extent (up to its last observed frame; interior
@@ -381,7 +394,10 @@ def viterbi(log_init, log_trans, log_lik, mask):
     return _viterbi_core(*_validate(log_init, log_trans, log_lik, mask))
 
 
-def smoothed_marginals(log_init, log_trans, log_lik, mask):
+def smoothed_marginals(log_init: Float[ArrayLike, " K"] | Float[ArrayLike, "N K"],
+                       log_trans: Float[ArrayLike, "K K"] | Float[ArrayLike, "N K K"],
+                       log_lik: Float[ArrayLike, "N T K"], mask: Bool[ArrayLike, "N T"],
+) -> Float[Array, "N T K"]:
     """Posterior marginals p(z_t = k | all observed y) by scaled forward-backward.
 
     Args: as in `forward_filter`.

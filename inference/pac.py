@@ -5,7 +5,7 @@ The paper (Sec. IV-C) estimates `T_hat(s'|s,a) = w(s'|s,a) / w(s,a)` and bounds 
 `w(s,a) >= ceil(-2 / alpha^2 ln((1 - delta) / 2))`. Here `delta` is the *confidence level*
 (the paper's convention: 0.95), so the failure probability is `1 - delta`.
 
-Errata, stated openly (see DESIGN.md):
+Errata, stated openly (also listed in the README, "Errata"):
 - the paper prints 73777 for alpha = 0.01, delta = 0.95; the formula gives
   ceil(-2 / 0.01^2 ln 0.025) = ceil(73777.589) = 73778 (`PAPER_PRINTED_SAMPLES` keeps the
   printed number for side-by-side reports);
@@ -15,7 +15,7 @@ Errata, stated openly (see DESIGN.md):
   which is what the alpha-approximation of Definition 3 needs, takes a union bound over the
   entries ("hoeffding_row", "hoeffding_model") or an L1 bound on whole rows ("l1_row",
   "l1_model": Weissman et al. 2003, `P(||p_hat - p||_1 >= eps) <= (2^S - 2) exp(-n eps^2 / 2)`);
-- Theorem 1 uses alpha = eps / (H^2 N Rmax) entrywise; the simulation lemma
+- Theorem 1 uses alpha = eps / (H^2 |S| Rmax) entrywise; the simulation lemma
   `|V^f_M - V^f_Mbar| <= Rmax H (H - 1) / 2 max_{s,a} ||T_M(.|s,a) - T_Mbar(.|s,a)||_1`
   (rewards |R| <= Rmax, observation function shared) is also valid and much tighter.
 
@@ -40,6 +40,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Int
 
 from models.pomdp import product_state_index, product_state_split
 from models.validation import check_int, check_shape
@@ -200,7 +201,9 @@ def _count_core(states, actions, valid, num_states_arr, num_actions_arr):
     return totals.reshape(num_actions, num_states, num_states)
 
 
-def count_transitions(states, actions, num_states, num_actions, mask=None):
+def count_transitions(states: Int[ArrayLike, "N T"], actions: Int[ArrayLike, "N T"],
+                      num_states: int, num_actions: int,
+                      mask: Bool[ArrayLike, "N T"] | None = None) -> Int[Array, "A S S"]:
     """Transition counts `w[a, s, s']` from state and action sequences.
 
     Args:
@@ -276,7 +279,7 @@ class TransitionEstimate(NamedTuple):
     unvisited: np.ndarray
 
 
-def estimate_transitions(counts, *, prior=None) -> TransitionEstimate:
+def estimate_transitions(counts: Int[ArrayLike, "A S S"], *, prior=None) -> TransitionEstimate:
     """Sample-mean transition estimate `T_hat = w(s'|s,a) / w(s,a)`.
 
     Args:
@@ -342,7 +345,7 @@ def _as_bounds(bound):
 class Problem1Plan:
     """Problem 1: samples required and still missing per (s, a), for each bound.
 
-    `alpha = epsilon / (2 H^2 N Rmax)` is Theorem 2's entrywise accuracy; `l1_radius =
+    `alpha = epsilon / (2 H^2 |S| Rmax)` is Theorem 2's entrywise accuracy; `l1_radius =
     epsilon / (Rmax H (H - 1))` is the row L1 radius the simulation lemma needs for the same
     optimality loss (inf at H = 1: one step never depends on T). `required[b]` samples per
     pair, `missing[b][a, s] = max(required - w(s,a), 0)`, `statements[b]` the confidence
@@ -379,7 +382,7 @@ def plan_samples(
       horizon: H. reward_max: Rmax (|R| <= Rmax). delta: confidence level in (0, 1).
       epsilon: allowed optimality loss `|V^g_M - V^f_M|` (Theorem 2), > 0.
       bound: one bound name or several (default all of `BOUNDS`). Entrywise bounds use
-        `alpha = epsilon / (2 H^2 N Rmax)`; the L1 bounds use the simulation-lemma radius.
+        `alpha = epsilon / (2 H^2 |S| Rmax)`; the L1 bounds use the simulation-lemma radius.
     """
     counts, horizon, reward_max, delta = _check_problem(counts, horizon, reward_max, delta)
     epsilon = float(epsilon)
@@ -431,7 +434,7 @@ class CertifiedEpsilon:
 
     `halfwidth[b][a, s]`: entrywise alpha (or L1 radius for the L1 bounds) of each row;
     `worst[b]`: its maximum (inf if some pair is unvisited); `worst_pair[b]`: (a, s) attaining
-    it; `epsilon[b]`: Theorem 2's `2 H^2 N Rmax * worst` for entrywise bounds, the simulation
+    it; `epsilon[b]`: Theorem 2's `2 H^2 |S| Rmax * worst` for entrywise bounds, the simulation
     lemma's `Rmax H (H - 1) * worst` for the L1 bounds (0 at H = 1). Values are not clipped: an
     epsilon above the trivial `2 H Rmax` certifies nothing useful.
     """

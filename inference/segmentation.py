@@ -8,6 +8,7 @@ them one to one by the Hungarian method on frame overlap (`overlap`).
 from __future__ import annotations
 
 import numpy as np
+from jaxtyping import ArrayLike, Bool, Float, Int
 from scipy.optimize import linear_sum_assignment
 
 __all__ = [
@@ -86,7 +87,8 @@ def label_states(segmentation, truth, mask, num_learned, num_true):
     return labels
 
 
-def mean_dwell(segmentation, mask, num_states) -> np.ndarray:
+def mean_dwell(segmentation: Int[ArrayLike, "N T"], mask: Bool[ArrayLike, "N T"],
+               num_states: int) -> Float[np.ndarray, " K"]:
     """Mean run length of each state over the observed frames of z[N, T]; 0 for unused states.
 
     Runs are counted on each sequence's observed frames only, so imputed values at dropouts
@@ -120,7 +122,8 @@ def match_labels(z, point_labels, mask, num_feat: int) -> np.ndarray:
     return out
 
 
-def decode_epochs(y, mask, params) -> np.ndarray:
+def decode_epochs(y: Float[ArrayLike, "E F D"], mask: Bool[ArrayLike, "E F"],
+                  params) -> Int[np.ndarray, " E"]:
     """State of each epoch: the one maximising the epoch's summed frame log-likelihood.
 
     Args: y `[E, F, D]` (E epochs of F frames, already in the model's units, e.g. standardised),

@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.scipy.special import betaln, gammaln
+from jaxtyping import Array, Bool, Float, Int
 
 from inference import hmm
 from models import emissions as em
@@ -72,25 +73,25 @@ _UNROLL = 1
 class SweepData(NamedTuple):
     """The data, with the masks every move needs."""
 
-    y: Any  # [N, T, D], zero at masked frames
-    mask: Any  # [N, T] observed
-    usable: Any  # [N, T] frames with a likelihood (VAR: the lags observed too)
-    extent: Any  # [N, T] frames up to the last observed one (transitions are scored there)
+    y: Float[Array, "N T D"]  # zero at masked frames
+    mask: Bool[Array, "N T"]  # observed
+    usable: Bool[Array, "N T"]  # frames with a likelihood (VAR: the lags observed too)
+    extent: Bool[Array, "N T"]  # frames up to the last observed one (transitions scored there)
 
 
 class GibbsState(NamedTuple):
     """What one sweep carries to the next."""
 
-    features: Any  # f [N, L] bool
-    feature_weights: Any  # omega [L]
-    transition_weights: Any  # eta [N, L, L]
+    features: Bool[Array, "N L"]  # f
+    feature_weights: Float[Array, " L"]  # omega
+    transition_weights: Float[Array, "N L L"]  # eta
     emission: Any  # GaussianParams or ARParams, leading axis L
-    states: Any  # z [N, T] int32
-    ibp_mass: Any  # scalar
-    transition_concentration: Any  # gamma, scalar
-    stickiness: Any  # kappa, scalar
-    log_lik: Any  # [T, N, L] emission log-likelihood at `emission` (0 at unusable frames)
-    log_marginal: Any  # [N] forward-algorithm log p(y_i | f_i, eta_i, theta)
+    states: Int[Array, "N T"]  # z
+    ibp_mass: Float[Array, ""]
+    transition_concentration: Float[Array, ""]  # gamma
+    stickiness: Float[Array, ""]  # kappa
+    log_lik: Float[Array, "T N L"]  # emission log-likelihood at `emission` (0 if unusable)
+    log_marginal: Float[Array, " N"]  # forward-algorithm log p(y_i | f_i, eta_i, theta)
 
 
 class SweepInfo(NamedTuple):

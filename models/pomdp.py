@@ -1,6 +1,6 @@
 """The POMDP container, product-space helpers and the Cassandra `.pomdp` text format.
 
-Conventions (DESIGN.md, "Stage 4"):
+Conventions (as in `inference/planning`):
 
 - `T[a, s, s'] = T(s' | s, a)`, shape `[A, S, S]`;
 - `E[s', o] = E(o | s')` or `E[a, s', o] = E(o | s', a)`: the observation of the state just
