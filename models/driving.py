@@ -30,7 +30,7 @@ measured against the truth.
 
 Randomness: every random function takes a `jax.random` key (an int seed is accepted and read as
 `jax.random.PRNGKey(seed)`); the key's data seeds a numpy `SeedSequence` whose spawned children
-are the named streams, one per draw. Same key, same data. The generators run on the host in
+are the named streams, one per draw (`models.rng.streams`). Same key, same data. The generators run on the host in
 numpy float64 (sequential loops and recurrences; this also avoids recompiling JAX's PRNG for
 every new shape), so they are not meant to be called under `jit`. Datasets come back as numpy
 arrays; floats are cast to JAX's default dtype (float32, or float64 under `jax_enable_x64`).
@@ -48,6 +48,7 @@ import numpy as np
 import scipy.signal
 
 from models.pomdp import product_state_index, product_state_split
+from models.rng import streams
 
 BEHAVIOURS = ("straight", "turn_left", "turn_right", "phone", "console", "mirror")
 ACTIONS = ("none", "advice", "warning")
@@ -329,24 +330,6 @@ def decision_model(config: TestbedConfig = DEFAULT_CONFIG) -> DecisionModel:
 # --------------------------------------------------------------------------- helpers
 
 
-def _root_seed(key) -> np.random.SeedSequence:
-    """A numpy SeedSequence from a JAX key (or an int seed, read as jax.random.PRNGKey(seed))."""
-    if isinstance(key, (int, np.integer)):
-        key = jax.random.PRNGKey(int(key))
-    try:
-        words = np.asarray(jax.random.key_data(key)).ravel()
-    except Exception as err:
-        raise TypeError(f"key must be a jax.random key or an int seed, got {key!r}") from err
-    return np.random.SeedSequence([int(w) for w in words.astype(np.uint32)])
-
-
-def _streams(key, names) -> dict:
-    """Independent numpy Generators, one per named draw, derived from `key` (same key, same
-    numbers). `names` fixes the order of the spawned children."""
-    children = _root_seed(key).spawn(len(names))
-    return {name: np.random.default_rng(child) for name, child in zip(names, children)}
-
-
 def _float_dtype():
     """JAX's default float: float32, or float64 under jax_enable_x64 (context manager too)."""
     return jax.dtypes.canonicalize_dtype(np.float64)
@@ -507,7 +490,7 @@ def sample_frames(key, behaviour, num_frames: int, config: TestbedConfig = DEFAU
     num_frames = int(num_frames)
     if num_frames < 0:
         raise ValueError(f"num_frames must be >= 0, got {num_frames}")
-    rng = _streams(key, ("wobble", "noise"))
+    rng = streams(key, ("wobble", "noise"))
     P, W = _pose_tables(config)
     z = rng["wobble"].standard_normal((num_frames, _NUM_POSE))
     y = _markers(P[behaviour] + W[behaviour] * z, config)
@@ -576,7 +559,7 @@ def demonstrations(key, config: TestbedConfig = DEFAULT_CONFIG, num_sequences: i
     num_epochs = -(-num_frames // config.epoch_frames)
     names = ["initial"] + [f"{kind}{i}" for i in range(num_sequences)
                            for kind in ("epochs", "frames")]
-    rng = _streams(key, names)
+    rng = streams(key, names)
     s0 = _sample_initial(rng["initial"], config, num_sequences)
     states, actions, ys, missing = [], [], [], []
     for i in range(num_sequences):
@@ -610,7 +593,7 @@ def interaction_log(key, config: TestbedConfig = DEFAULT_CONFIG, num_epochs: int
     if num_epochs < 0:
         raise ValueError(f"num_epochs must be >= 0, got {num_epochs}")
     policy = _policy_array(policy, config, default_uniform=True)
-    rng = _streams(key, ("initial", "epochs", "frames"))
+    rng = streams(key, ("initial", "epochs", "frames"))
     if initial_state is None:
         s0 = int(_sample_initial(rng["initial"], config))
     else:
