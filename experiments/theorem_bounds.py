@@ -22,6 +22,9 @@ its value is the sum over o1 of the subtree values weighted by b0 * E1[:, o1], s
 of |dV| over all A^(O (O^H - 1)/(O - 1)) observe-first trees is obtained exactly from the
 A^((O^H - 1)/(O - 1)) act-first trees (vectorised), one maximisation per o1.
 
+The instances, alpha boxes, projection and the simulation-lemma bound live in
+`inference.planning.bounds`; this script only computes and plots.
+
 Adversarial search: projected gradient ascent (optax Adam; jax.grad through the exact
 backward recursion) on the gap inside {|Tbar - T| <= alpha} intersected with the simplex,
 and for Theorem 2 on a Boltzmann-smoothed loss with annealed temperature.
@@ -36,11 +39,19 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 
 from experiments.common import FIGURES, check_scale, parse_args, save_outputs, use_agg_backend
-from inference.planning import enumerate_policies, num_policies, tree_alphas
+from inference.planning import (
+    alpha_box,
+    enumerate_policies,
+    num_policies,
+    project_box_simplex,
+    random_perturbation,
+    random_pomdp,
+    simulation_bound,
+    tree_alphas,
+)
 from models.pomdp import POMDP
 
 OUTPUTS = ("theorem1", "theorem2")
@@ -63,72 +74,6 @@ def _grid():
                     if num_policies(A, O, H, convention="act_first") <= MAX_TREES:
                         out.append((N, A, O, H))
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Instances, perturbations, projection
-# ---------------------------------------------------------------------------------------------
-def _flat_dirichlet(key, shape):
-    """Dirichlet(1, ..., 1) rows over the last axis (normalised exponentials: exact, and much
-    cheaper to compile than the general gamma sampler)."""
-    x = jax.random.exponential(key, shape, dtype=jnp.float64)
-    return x / x.sum(axis=-1, keepdims=True)
-
-
-@partial(jax.jit, static_argnames=("num_states", "num_actions", "num_obs"))
-def _random_arrays(key, num_states, num_actions, num_obs):
-    k_t, k_e, k_r, k_b = jax.random.split(key, 4)
-    T = _flat_dirichlet(k_t, (num_actions, num_states, num_states))
-    E = _flat_dirichlet(k_e, (num_states, num_obs))
-    R = jax.random.uniform(k_r, (num_states, num_actions), jnp.float64, -1.0, 1.0)
-    b0 = _flat_dirichlet(k_b, (num_states,))
-    return T, E, R, b0
-
-
-def random_pomdp(key, num_states: int, num_actions: int, num_obs: int) -> POMDP:
-    """Random instance (float64; call under jax.enable_x64): Dirichlet(1) rows for T, E and b0,
-    rewards uniform in [-1, 1]."""
-    T, E, R, b0 = (np.asarray(x, np.float64)
-                   for x in _random_arrays(key, num_states, num_actions, num_obs))
-    return POMDP(T=T, E=E, R=R, b0=b0)
-
-
-@partial(jax.jit, static_argnames=("iters",))
-def project_box_simplex(Y, lo, hi, iters: int = 100):
-    """Euclidean projection of each row of Y onto {lo <= x <= hi, sum x = 1} (bisection on the
-    shift tau of x = clip(y - tau, lo, hi); the set must be non-empty)."""
-    a = (Y - hi).min(axis=-1)
-    b = (Y - lo).max(axis=-1)
-
-    def body(_, ab):
-        a, b = ab
-        tau = 0.5 * (a + b)
-        s = jnp.clip(Y - tau[..., None], lo, hi).sum(axis=-1)
-        return jnp.where(s > 1.0, tau, a), jnp.where(s > 1.0, b, tau)
-
-    a, b = jax.lax.fori_loop(0, iters, body, (a, b))
-    return jnp.clip(Y - 0.5 * (a + b)[..., None], lo, hi)
-
-
-def alpha_box(T, alpha):
-    return jnp.maximum(T - alpha, 0.0), jnp.minimum(T + alpha, 1.0)
-
-
-@partial(jax.jit, static_argnames=("kind",))
-def random_perturbation(key, T, alpha, kind: str):
-    """Tbar in the alpha box with stochastic rows: uniform or sign (+-alpha) noise, projected."""
-    lo, hi = alpha_box(T, alpha)
-    if kind == "uniform":
-        noise = jax.random.uniform(key, T.shape, minval=-alpha, maxval=alpha, dtype=T.dtype)
-    else:
-        noise = alpha * jax.random.rademacher(key, T.shape, dtype=T.dtype)
-    return project_box_simplex(T + noise, lo, hi)
-
-
-def simulation_bound(T, Tbar, horizon: int, reward_max: float) -> float:
-    """Rmax * H (H - 1) / 2 * max_{s,a} ||dT(.|s,a)||_1."""
-    l1 = float(jnp.abs(T - Tbar).sum(axis=-1).max())
-    return reward_max * horizon * (horizon - 1) / 2 * l1
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ from inference.planning import (
     belief_update,
     enumerate_policies,
     evaluate_controller,
+    evaluate_graph,
     evaluate_policies,
     evaluate_policy,
     evaluate_policy_bruteforce,
@@ -21,9 +22,12 @@ from inference.planning import (
     num_policies,
     optimal_policy,
     optimal_value,
+    policy_graph_from_alpha_policy,
+    policy_graph_from_tree,
     rollout,
 )
 from models.pomdp import POMDP
+from models.rng import streams
 from tests.problems import random_pomdp, tiger
 
 
@@ -192,6 +196,42 @@ def test_point_based_bounds_bracket_exact(convention, x64):
         v = float(evaluate_policy(m, plan.tree, discount=discount, convention=convention))
         assert abs(v - plan.value) < 1e-9 * max(1.0, abs(v))
         assert abs(evaluate_controller(m, plan.policy, discount=discount) - plan.value) < 1e-9
+
+
+def test_point_based_key_fixes_the_plan(x64):
+    """Same key (or int seed), same plan; the default is seed 0; another key may differ."""
+    m = random_pomdp(np.random.default_rng(3), S=4, A=3, O=2)
+    kw = {"num_beliefs": 32, "convention": "act_first", "discount": 0.9}
+    plans = [optimal_policy(m, 3, "point_based", key=k, **kw)
+             for k in (jax.random.PRNGKey(0), 0, None, jax.random.PRNGKey(1))]
+    # one plan per belief point, so the stored vectors show the belief set
+    same = [np.array_equal(p.policy.alphas[0], plans[0].policy.alphas[0]) for p in plans]
+    assert same == [True, True, True, False]
+    assert len({p.upper for p in plans[:3]}) == 1
+    assert optimal_policy(m, 3, "point_based", **kw).upper == plans[0].upper
+
+
+def test_belief_set_and_expansion_draw_from_different_streams():
+    """The point-based solver's two host-side draws never share a numpy seed."""
+    rng = streams(jax.random.PRNGKey(4), ("beliefs", "expansion"))
+    assert rng["beliefs"].random(4).tolist() != rng["expansion"].random(4).tolist()
+    again = streams(jax.random.PRNGKey(4), ("beliefs", "expansion"))["beliefs"].random(4)
+    assert again.tolist() == streams(jax.random.PRNGKey(4), ("beliefs",))["beliefs"].random(4).tolist()
+
+
+@pytest.mark.parametrize("convention", ["observe_first", "act_first"])
+def test_policy_graph_is_the_common_form(convention, x64):
+    """Trees and AlphaPolicies convert to one PolicyGraph with the same value and actions."""
+    m = random_pomdp(np.random.default_rng(9), S=3, A=2, O=2, action_obs=True)
+    plan = optimal_policy(m, 3, "exact", convention=convention, discount=0.9)
+    from_tree = policy_graph_from_tree(plan.tree, convention=convention)
+    from_alpha = policy_graph_from_alpha_policy(plan.policy)
+    assert from_tree.convention == from_alpha.convention == convention
+    for graph in (from_tree, from_alpha, plan.graph):
+        assert abs(evaluate_graph(m, graph, discount=0.9) - plan.value) < 1e-9
+        np.testing.assert_array_equal(graph.to_tree()[-1], plan.tree[-1])
+    history = (1, 0, 1) if convention == "observe_first" else (1, 0)
+    assert from_tree.act(history) == from_alpha.act(history) == plan.act(history)
 
 
 def test_optimal_policy_validates():

@@ -1,17 +1,23 @@
 import itertools
+import re
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import linprog
 
+from inference.planning import optimal_policy
 from inference.robust import (
     PolicyGraph,
     interval_extreme,
     optimistic_value_bound,
+    policy_graph_from_alpha_policy,
     policy_graph_from_tree,
     policy_graph_value,
     robust_policy_value,
 )
+from models.pomdp import POMDP
 
 
 @pytest.fixture(autouse=True)
@@ -138,13 +144,39 @@ def test_bad_graph_is_rejected():
 @pytest.mark.parametrize("method", ["exact", "point_based"])
 def test_planner_policy_graph_has_the_planner_value(method):
     """The AlphaPolicy -> PolicyGraph conversion keeps the plan: same exact value."""
-    from inference.planning import optimal_policy
-    from inference.robust import policy_graph_from_alpha_policy
-    from models.pomdp import POMDP
-
     rng = np.random.default_rng(11)
     T, E, R, b0 = random_model(rng, S=3, A=2, O=2)
     pomdp = POMDP(T=T, E=E, R=R, b0=b0)
     plan = optimal_policy(pomdp, 3, method, num_beliefs=16)
     graph = policy_graph_from_alpha_policy(plan.policy)
     np.testing.assert_allclose(policy_graph_value(graph, T, E, R, b0), plan.value, atol=1e-9)
+
+
+def test_robust_value_runs_under_jit():
+    """The core is traceable: jit over the interval sets (and the graph) gives the same value."""
+    rng = np.random.default_rng(5)
+    T, E, R, b0 = random_model(rng, S=3, A=2, O=2)
+    graph = policy_graph_from_tree(tuple(rng.integers(0, 2, size=(2,) * (t + 1)) for t in range(3)))
+    args = (np.clip(T - 0.05, 0, 1), np.clip(T + 0.05, 0, 1), np.clip(E - 0.02, 0, 1),
+            np.clip(E + 0.02, 0, 1), R, b0)
+    jitted = jax.jit(robust_policy_value, static_argnames="maximise")
+    for maximise in (False, True):
+        want = robust_policy_value(graph, *args, maximise=maximise)
+        np.testing.assert_allclose(float(jitted(graph, *args, maximise=maximise)), want,
+                                   atol=1e-12)
+    grad = jax.grad(lambda lo: robust_policy_value(graph, lo, *args[1:]))(jnp.asarray(args[0]))
+    assert grad.shape == T.shape and np.all(np.isfinite(grad))
+
+
+def test_interval_errors_name_the_entry():
+    rng = np.random.default_rng(0)
+    T, E, R, b0 = random_model(rng, S=4, A=3, O=2)
+    graph = policy_graph_from_tree((np.zeros(2, int),))
+    T_lo = T.copy()
+    T_lo[2, 1, 3] += 0.5
+    with pytest.raises(ValueError, match=re.escape("T_lo[2, 1, 3] > T_hi[2, 1, 3]")):
+        robust_policy_value(graph, T_lo, T, E, E, R, b0)
+    E_hi = E.copy()
+    E_hi[3] = 0.1
+    with pytest.raises(ValueError, match=re.escape("empty at row E[3, :]")):
+        robust_policy_value(graph, T, T, E * 0, E_hi, R, b0)

@@ -6,26 +6,35 @@ import numpy as np
 import pytest
 
 from experiments import theorem_bounds as tb
-from inference.planning import enumerate_policies, evaluate_policies, optimal_policy
+from inference.planning import (
+    alpha_box,
+    enumerate_policies,
+    evaluate_policies,
+    evaluate_policy,
+    optimal_policy,
+    project_box_simplex,
+    random_perturbation,
+    random_pomdp,
+)
 
 
 @pytest.fixture
 def instance(x64):
-    m = tb.random_pomdp(jax.random.PRNGKey(3), 3, 2, 2)
+    m = random_pomdp(jax.random.PRNGKey(3), 3, 2, 2)
     return m, enumerate_policies(2, 2, 3, convention="act_first")
 
 
 def test_projection_is_feasible_and_idempotent(x64):
     key = jax.random.PRNGKey(0)
-    T = tb.random_pomdp(key, 4, 3, 2).T
+    T = random_pomdp(key, 4, 3, 2).T
     alpha = 0.05
     for kind in ("uniform", "sign"):
-        X = tb.random_perturbation(jax.random.PRNGKey(1), jnp.asarray(T), alpha, kind)
+        X = random_perturbation(jax.random.PRNGKey(1), jnp.asarray(T), alpha, kind)
         assert float(jnp.abs(X - T).max()) <= alpha + 1e-12
         assert float(X.min()) >= 0.0
         np.testing.assert_allclose(X.sum(axis=-1), 1.0, atol=1e-12)
-        lo, hi = tb.alpha_box(jnp.asarray(T), alpha)
-        np.testing.assert_allclose(tb.project_box_simplex(X, lo, hi), X, atol=1e-12)
+        lo, hi = alpha_box(jnp.asarray(T), alpha)
+        np.testing.assert_allclose(project_box_simplex(X, lo, hi), X, atol=1e-12)
 
 
 def test_every_tree_decomposition_matches_full_enumeration(instance):
@@ -33,7 +42,7 @@ def test_every_tree_decomposition_matches_full_enumeration(instance):
     observe-first trees (horizon 2, 64 trees)."""
     m, _ = instance
     sub = enumerate_policies(2, 2, 2, convention="act_first")
-    Tbar = tb.random_perturbation(jax.random.PRNGKey(5), jnp.asarray(m.T), 0.1, "sign")
+    Tbar = random_perturbation(jax.random.PRNGKey(5), jnp.asarray(m.T), 0.1, "sign")
     mbar = type(m)(T=np.asarray(Tbar), E=m.E, R=m.R, b0=m.b0)
     v, vbar = tb.subtree_values(m, sub), tb.subtree_values(m, sub, Tbar)
     full = enumerate_policies(2, 2, 2)
@@ -44,7 +53,6 @@ def test_every_tree_decomposition_matches_full_enumeration(instance):
     # and the loss agrees with the exact DP solver
     f = optimal_policy(mbar, 2, "exact")
     g = optimal_policy(m, 2, "exact")
-    from inference.planning import evaluate_policy
     assert abs(g.value - float(evaluate_policy(m, f.tree)) - loss_full) < 1e-9
 
 
