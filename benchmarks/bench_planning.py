@@ -16,9 +16,8 @@ import time
 import jax
 import numpy as np
 
-from experiments.fig_policy_tree import tiger
 from inference.planning import fast_informed_bound, optimal_policy
-from models.pomdp import POMDP
+from models.pomdp import POMDP, tiger
 
 
 def driver_like(seed: int = 0, S: int = 60, A: int = 3, O: int = 60) -> POMDP:

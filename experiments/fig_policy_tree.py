@@ -19,19 +19,9 @@ from inference.planning import (
     optimal_policy,
     policy_alpha_vectors,
 )
-from models.pomdp import POMDP
+from models.pomdp import POMDP, tiger
 
 OUTPUTS = ("policy_tree",)
-
-
-def tiger() -> POMDP:
-    """Tiger: listen -1 (accuracy 0.85), wrong door -100, treasure +10, opening resets."""
-    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    E = np.stack([[[0.85, 0.15], [0.15, 0.85]], np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    R = np.array([[-1.0, -100.0, 10.0], [-1.0, 10.0, -100.0]])
-    return POMDP(T=T, E=E, R=R, b0=[0.5, 0.5], state_names=("tiger-left", "tiger-right"),
-                 action_names=("listen", "open-left", "open-right"),
-                 obs_names=("hear-left", "hear-right"), first_obs_action=0)
 
 
 def _layout(horizon: int, num_obs: int):

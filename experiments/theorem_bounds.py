@@ -1,7 +1,7 @@
 """Theorems 1 and 2 of the paper checked against exact values of every policy tree.
 
-Theorem 1: if |T - Tbar| <= alpha = eps / (H^2 N Rmax) entrywise, then |V^f_M - V^f_Mbar| <= eps
-for every policy f. Theorem 2: with alpha = eps / (2 H^2 N Rmax), the policy f optimal for Mbar
+Theorem 1: if |T - Tbar| <= alpha = eps / (H^2 |S| Rmax) entrywise, then |V^f_M - V^f_Mbar| <= eps
+for every policy f. Theorem 2: with alpha = eps / (2 H^2 |S| Rmax), the policy f optimal for Mbar
 loses at most eps on M against the optimal policy g of M.
 
 The simulation lemma gives the tighter, valid bound used here as the reference
@@ -13,7 +13,7 @@ Derivation: replace the transitions one step at a time (hybrid models h_i); swap
 kernel changes the value by E[sum_s' dT(s'|s_i,a_i) W(s')], where W, the expected reward of
 the remaining H - i steps, lies in [-(H - i) Rmax, (H - i) Rmax]; since sum_s' dT = 0 this is
 at most ||dT||_1 * span(W) / 2 <= ||dT||_1 (H - i) Rmax; summing i = 1..H-1 gives H(H-1)/2.
-With ||dT||_1 <= N alpha the bound is eps (H - 1) / (2 H) < eps / 2, so Theorem 1 holds with at
+With ||dT||_1 <= |S| alpha the bound is eps (H - 1) / (2 H) < eps / 2, so Theorem 1 holds with at
 least a factor 2 to spare; Theorem 2 follows with loss <= |dV^f| + |dV^g| <= 2 * that bound.
 (The paper's proof writes an equality where only <= holds; the constant is fine.)
 
@@ -68,11 +68,11 @@ SETTINGS = {
 def _grid():
     out = []
     for H in (1, 2, 3, 4):
-        for N in (2, 3, 4):
+        for S in (2, 3, 4):
             for A in (2, 3):
                 for O in (2, 3):
                     if num_policies(A, O, H, convention="act_first") <= MAX_TREES:
-                        out.append((N, A, O, H))
+                        out.append((S, A, O, H))
     return out
 
 
@@ -191,18 +191,18 @@ def _ratio(x, bound, floor=1e-12):
     return 0.0 if x <= floor else math.inf
 
 
-def check_instance(key, N, A, O, H, *, eps=EPS, steps=80):
+def check_instance(key, S, A, O, H, *, eps=EPS, steps=80):
     """All numbers for one random instance (float64): Theorem 1 and Theorem 2 rows."""
     k_m, k_u, k_s, k_a1, k_2u, k_2s, k_a2 = jax.random.split(key, 7)
-    m = random_pomdp(k_m, N, A, O)
+    m = random_pomdp(k_m, S, A, O)
     rmax = m.reward_max
     trees = enumerate_policies(A, O, H, convention="act_first")
     T = jnp.asarray(m.T)
     v = subtree_values(m, trees)
-    base = {"N": N, "A": A, "O": O, "H": H, "reward_max": rmax, "num_act_first_trees": int(trees[0].shape[0]),
+    base = {"S": S, "A": A, "O": O, "H": H, "reward_max": rmax, "num_act_first_trees": int(trees[0].shape[0]),
                 "num_observe_first_trees": num_policies(A, O, H)}
 
-    alpha1 = eps / (H**2 * N * rmax)
+    alpha1 = eps / (H**2 * S * rmax)
     rows1 = []
     for kind, k in (("uniform", k_u), ("sign", k_s)):
         Tbar = random_perturbation(k, T, alpha1, kind)
@@ -216,13 +216,13 @@ def check_instance(key, N, A, O, H, *, eps=EPS, steps=80):
                  max_abs_dT=float(jnp.abs(T - Tbar).max()) if r["kind"] == "adversarial"
                  else None)
 
-    alpha2 = eps / (2 * H**2 * N * rmax)
+    alpha2 = eps / (2 * H**2 * S * rmax)
     rows2 = []
     for kind, k in (("uniform", k_2u), ("sign", k_2s)):
         Tbar = random_perturbation(k, T, alpha2, kind)
         loss = optimality_loss(v, subtree_values(m, trees, Tbar))
         rows2.append({"kind": kind, "loss": loss, "sim_bound": 2 * simulation_bound(T, Tbar, H, rmax)})
-    scale = max(rmax * H * (H - 1) / 2 * N * alpha2, 1e-12)
+    scale = max(rmax * H * (H - 1) / 2 * S * alpha2, 1e-12)
     loss, Tbar = adversarial_loss(m, trees, v, alpha2, k_a2, steps, scale)
     rows2.append({"kind": "adversarial", "loss": loss,
                       "sim_bound": 2 * simulation_bound(T, Tbar, H, rmax)})
@@ -249,7 +249,7 @@ def _summary(rows, value_key, rule, bound_note):
             "max_value": max(r[value_key] for r in sub)}
     return {
         "eps": rows[0]["eps"], "alpha_rule": rule, "bound": bound_note,
-        "instances": len({(r["N"], r["A"], r["O"], r["H"], r["seed"]) for r in rows}),
+        "instances": len({(r["S"], r["A"], r["O"], r["H"], r["seed"]) for r in rows}),
         "perturbations": len(rows),
         "violations": int(viol_eps + viol_sim),
         "violations_by_bound": {"paper_eps": int(viol_eps), "simulation_lemma": int(viol_sim)},
@@ -299,17 +299,17 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES) -> di
     rows1, rows2 = [], []
     with jax.enable_x64(True):
         key = jax.random.PRNGKey(seed)
-        for ci, (N, A, O, H) in enumerate(configs):
+        for ci, (S, A, O, H) in enumerate(configs):
             for i in range(cfg["instances"]):
                 k = jax.random.fold_in(jax.random.fold_in(key, ci), i)
-                r1, r2 = check_instance(k, N, A, O, H, steps=cfg["steps"])
+                r1, r2 = check_instance(k, S, A, O, H, steps=cfg["steps"])
                 for r in r1 + r2:
                     r["seed"] = i
                 rows1 += r1
                 rows2 += r2
-    s1 = _summary(rows1, "gap", "alpha = eps / (H^2 N Rmax)",
+    s1 = _summary(rows1, "gap", "alpha = eps / (H^2 |S| Rmax)",
                   "simulation lemma: Rmax H(H-1)/2 max ||dT||_1 (valid; <= eps (H-1)/(2H))")
-    s2 = _summary(rows2, "loss", "alpha = eps / (2 H^2 N Rmax)",
+    s2 = _summary(rows2, "loss", "alpha = eps / (2 H^2 |S| Rmax)",
                   "2 x simulation lemma: Rmax H(H-1) max ||dT||_1")
     elapsed = time.perf_counter() - start
     for s in (s1, s2):

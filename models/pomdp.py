@@ -43,6 +43,7 @@ __all__ = [
     "product_state_index",
     "product_state_split",
     "relabel_product_states",
+    "tiger",
     "to_cassandra",
 ]
 
@@ -490,3 +491,17 @@ def from_cassandra(text: str) -> tuple[POMDP, float]:
     pomdp = POMDP(T=T, E=E_out, R=R, b0=b0, state_names=state_names,
                   action_names=action_names, obs_names=obs_names)
     return pomdp, discount
+
+
+def tiger() -> POMDP:
+    """The tiger problem (Kaelbling, Littman and Cassandra 1998), observe-first or act-first.
+
+    Listening costs 1 and hears the tiger's side with probability 0.85; the wrong door costs
+    100, the right one earns 10, and opening a door resets the tiger uniformly.
+    """
+    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
+    E = np.stack([[[0.85, 0.15], [0.15, 0.85]], np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
+    R = np.array([[-1.0, -100.0, 10.0], [-1.0, 10.0, -100.0]])
+    return POMDP(T=T, E=E, R=R, b0=[0.5, 0.5], state_names=("tiger-left", "tiger-right"),
+                 action_names=("listen", "open-left", "open-right"),
+                 obs_names=("hear-left", "hear-right"), first_obs_action=0)

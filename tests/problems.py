@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from models.bphmm import BPHMMConfig
-from models.pomdp import POMDP
+from models.pomdp import POMDP, tiger  # noqa: F401  (re-exported for the tests)
 
 # Which of the six behaviours each sequence uses: some shared by all, some unique.
 USAGE = [(0, 1, 2, 3), (0, 1, 4), (0, 2, 5)]
@@ -51,15 +51,6 @@ def tiny_data():
     mask[0, 12] = False  # an interior dropout
     y[0, 12] = np.nan
     return y[:2], mask[:2]
-
-
-def tiger():
-    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    E = np.stack([[[0.85, 0.15], [0.15, 0.85]], np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
-    R = np.array([[-1.0, -100.0, 10.0], [-1.0, 10.0, -100.0]])
-    return POMDP(T=T, E=E, R=R, b0=[0.5, 0.5], state_names=("tiger-left", "tiger-right"),
-                 action_names=("listen", "open-left", "open-right"),
-                 obs_names=("tiger-left", "tiger-right"))
 
 
 def random_pomdp(rng, S=3, A=2, O=2, action_obs=False):

@@ -1,6 +1,6 @@
 """Robust certificates: bracket a policy's value over interval confidence sets of T and E.
 
-The paper's certificate inverts Theorem 2 (alpha = eps / (2 H^2 N Rmax) entrywise), which at 60
+The paper's certificate inverts Theorem 2 (alpha = eps / (2 H^2 |S| Rmax) entrywise), which at 60
 states is vacuous for any realistic amount of data. Here the learned model's uncertainty is kept
 as intervals instead:
 
