@@ -74,7 +74,8 @@ def main(argv=None):
     record("ours forward_filter", lambda: hmm.forward_filter(log_init, log_trans, log_lik, mask), n)
     record("ours ffbs", lambda: hmm.ffbs(key_ours, log_init, log_trans, log_lik, mask), n)
     record("ours forward core", lambda: hmm._forward_core(log_init, log_trans, log_lik, mask), n)
-    record("ours ffbs core", lambda: hmm._ffbs_core(key_ours, log_init, log_trans, log_lik, mask), n)
+    record("ours ffbs core",
+           lambda: hmm._ffbs_core(key_ours, log_init, log_trans, log_lik, mask), n)
     record("ours viterbi", lambda: hmm.viterbi(log_init, log_trans, log_lik, mask), n)
     record("ours smoothed_marginals",
            lambda: hmm.smoothed_marginals(log_init, log_trans, log_lik, mask), n)

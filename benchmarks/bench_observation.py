@@ -3,8 +3,9 @@
 All estimate the same confusion matrix of the ML rule. The main NumPy baseline is a tuned one:
 it draws with numpy.random, computes all K log-densities through precomputed inverse Cholesky
 factors in one matmul and takes the argmax, in chunks. A second, textbook baseline uses
-`multivariate_normal` draws and scipy's `logpdf` per state (one run: it is slow). JAX runs `inference.observation.observation_matrix` (jit, chunked scan). Target: 10x
-faster than NumPy and under 1 s on a 2-core CPU. Prints seconds and the ratio.
+`multivariate_normal` draws and scipy's `logpdf` per state (one run: it is slow). JAX runs
+`inference.observation.observation_matrix` (jit, chunked scan). Target: 10x faster than NumPy
+and under 1 s on a 2-core CPU. Prints seconds and the ratio.
 
     python benchmarks/bench_observation.py [--num-samples 1000000] [--repeats 3]
 """

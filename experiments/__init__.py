@@ -1,0 +1,1 @@
+"""Experiment scripts: one per paper figure or claim (`python -m experiments.reproduce`)."""

@@ -2,9 +2,10 @@
 
 Every experiment module exposes
 
-    OUTPUTS: tuple[str, ...]          # names written as figures/<name>.png and figures/<name>.json
-    def run(*, scale="default", seed=0, out_dir=FIGURES) -> dict   # computes, plots, writes, returns numbers
-    def main(argv=None)               # argparse wrapper: --scale, --seed, --out-dir
+    OUTPUTS: tuple[str, ...]    # names written as figures/<name>.png and figures/<name>.json
+    def run(*, scale="default", seed=0, out_dir=FIGURES) -> dict
+                                # computes, plots, writes, returns the numbers
+    def main(argv=None)         # argparse wrapper: --scale, --seed, --out-dir
 
 `scale` is one of SCALES: "tiny" (seconds, used by the test suite), "default" (what
 `make reproduce` runs on a 2-core CPU) and "paper" (the paper's full sizes).

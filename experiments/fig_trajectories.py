@@ -173,7 +173,8 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES) -> di
     scene = {
         "num_lanes": config.num_lanes, "behaviours": list(dr.BEHAVIOURS),
         "actions": list(dr.ACTIONS), "markers": list(dr.MARKERS),
-        "num_states": config.num_states, "state_index": "(behaviour * num_lanes + lane) * 2 + front",
+        "num_states": config.num_states,
+        "state_index": "(behaviour * num_lanes + lane) * 2 + front",
         "steady_pose_m": {name: p.round(4).tolist()
                           for name, p in zip(dr.BEHAVIOURS, dr.steady_pose(config))},
         "reward_table": {"rows": list(dr.REWARD_CATEGORIES), "columns": list(dr.ACTIONS),

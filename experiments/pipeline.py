@@ -59,7 +59,8 @@ STAGES = (
     {"title": "Transitions on S_D x S_R x S_E with actions",
      "function": "inference.pac.count_transitions", "output": "T_hat(s'|s,a), visits"},
     {"title": "Problem 1: PAC report",
-     "function": "inference.pac.certified_epsilon", "output": "certified eps at delta, samples missing"},
+     "function": "inference.pac.certified_epsilon",
+     "output": "certified eps at delta, samples missing"},
     {"title": "Finite-horizon planning on the learned model",
      "function": "inference.planning.optimal_policy", "output": "policy f (policy graph)"},
     {"title": "Evaluation on the true model + robust certificate",
@@ -284,8 +285,9 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     report = {
         "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
         "true_num_states": nb, "learned_num_states": K, "bphmm_num_states": K_all,
-        "transient_states": {str(int(k)): {"mean_dwell_frames": float(dwell[k]),
-                                           "frame_share": float(np.mean(segmentation[demos.mask] == k))}
+        "transient_states": {str(int(k)): {
+            "mean_dwell_frames": float(dwell[k]),
+            "frame_share": float(np.mean(segmentation[demos.mask] == k))}
                              for k in np.flatnonzero((dwell > 0) & (dwell < config.epoch_frames))},
         "hamming": hamming,
         "num_states_posterior": {str(k): float(v) for k, v in fit.num_states_posterior.items()},
@@ -295,7 +297,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "num_epochs": s["num_epochs"], "unvisited_pairs": int(estimate.unvisited.sum()),
         "unvisited_rows_planned_as": "uniform", "confidence_set": box.method + " + Bonferroni",
         "num_pairs": int(estimate.unvisited.size),
-        "min_visits": int(estimate.visits.min()), "median_visits": float(np.median(estimate.visits)),
+        "min_visits": int(estimate.visits.min()),
+        "median_visits": float(np.median(estimate.visits)),
         "observation": {
             "mc_samples_per_state": s["mc_samples"], "E_learned": E_D, "E_measured_on_truth": C,
         },
@@ -312,7 +315,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     report["V_f_true_inside_robust_bounds"] = bool(v_lower - 1e-9 <= v_f <= v_upper + 1e-9)
     # The robust interval is a guarantee only if the truth lies in both confidence sets.
     report["certificate_premises_hold"] = False
-    report["loss_within_certified_bound"] = bool(report["loss_upper"] <= report["certified_loss_bound"])
+    report["loss_within_certified_bound"] = bool(
+        report["loss_upper"] <= report["certified_loss_bound"])
     if one_to_one:
         T_true_l = relabel_product_states(truth.T, labels, nl, ne)
         visited = ~estimate.unvisited

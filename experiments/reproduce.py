@@ -5,9 +5,10 @@
     python -m experiments.reproduce --only theorem_bounds --force
 
 An experiment is skipped when its outputs exist and a fingerprint of everything it depends on
-(the source of models/, inference/ and experiments/, the scale and the seed) matches the one recorded when it last ran; `--force` reruns it. Each experiment writes its
-outputs atomically, so an interrupted run leaves either the old or the new files, and rerunning
-picks up where it stopped.
+(the source of models/, inference/ and experiments/, the scale and the seed) matches the one
+recorded when it last ran; `--force` reruns it. Each experiment writes its outputs atomically,
+so an interrupted run leaves either the old or the new files, and rerunning picks up where it
+stopped.
 """
 
 from __future__ import annotations
@@ -100,7 +101,8 @@ def main(argv=None) -> int:
         write_json(out_dir / MANIFEST, manifest)
         print(f"{label}: done in {timings[name]:.1f} s", flush=True)
     total = time.perf_counter() - start
-    print(f"reproduce: {len(timings)} experiment(s) run, {total:.1f} s in all; outputs in {out_dir}")
+    print(f"reproduce: {len(timings)} experiment(s) run, {total:.1f} s in all; "
+          f"outputs in {out_dir}")
     return 0
 
 

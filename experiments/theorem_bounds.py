@@ -199,7 +199,8 @@ def check_instance(key, S, A, O, H, *, eps=EPS, steps=80):
     trees = enumerate_policies(A, O, H, convention="act_first")
     T = jnp.asarray(m.T)
     v = subtree_values(m, trees)
-    base = {"S": S, "A": A, "O": O, "H": H, "reward_max": rmax, "num_act_first_trees": int(trees[0].shape[0]),
+    base = {"S": S, "A": A, "O": O, "H": H, "reward_max": rmax,
+            "num_act_first_trees": int(trees[0].shape[0]),
                 "num_observe_first_trees": num_policies(A, O, H)}
 
     alpha1 = eps / (H**2 * S * rmax)
@@ -209,7 +210,8 @@ def check_instance(key, S, A, O, H, *, eps=EPS, steps=80):
         gap = max_gap(v, subtree_values(m, trees, Tbar))
         rows1.append({"kind": kind, "gap": gap, "sim_bound": simulation_bound(T, Tbar, H, rmax)})
     gap, Tbar = adversarial_gap(m, trees, v, alpha1, k_a1, steps)
-    rows1.append({"kind": "adversarial", "gap": gap, "sim_bound": simulation_bound(T, Tbar, H, rmax)})
+    rows1.append({"kind": "adversarial", "gap": gap,
+                  "sim_bound": simulation_bound(T, Tbar, H, rmax)})
     for r in rows1:
         r.update(base, alpha=alpha1, eps=eps, ratio_eps=r["gap"] / eps,
                  ratio_sim=_ratio(r["gap"], r["sim_bound"]),
@@ -221,7 +223,8 @@ def check_instance(key, S, A, O, H, *, eps=EPS, steps=80):
     for kind, k in (("uniform", k_2u), ("sign", k_2s)):
         Tbar = random_perturbation(k, T, alpha2, kind)
         loss = optimality_loss(v, subtree_values(m, trees, Tbar))
-        rows2.append({"kind": kind, "loss": loss, "sim_bound": 2 * simulation_bound(T, Tbar, H, rmax)})
+        rows2.append({"kind": kind, "loss": loss,
+                      "sim_bound": 2 * simulation_bound(T, Tbar, H, rmax)})
     scale = max(rmax * H * (H - 1) / 2 * S * alpha2, 1e-12)
     loss, Tbar = adversarial_loss(m, trees, v, alpha2, k_a2, steps, scale)
     rows2.append({"kind": "adversarial", "loss": loss,

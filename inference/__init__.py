@@ -1,0 +1,1 @@
+"""Inference: HMM messages, the BP-HMM sampler, observation functions, PAC bounds, planning."""

@@ -54,8 +54,8 @@ from jaxtyping import ArrayLike, Bool, Float
 from inference import hmm
 from inference import sweep as sw
 from inference.segmentation import match_labels
-from models.validation import check_int
 from models.bphmm import BPHMMConfig, emission_sites
+from models.validation import check_int
 
 __all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
            "block_standard_error", "decode", "load_result", "log_predictive",

@@ -31,9 +31,9 @@ from numpyro.infer.util import log_density
 from inference import fitted
 from inference import sweep as sw
 from inference.segmentation import normalised_hamming, relabel_first_appearance
-from models.validation import check_int
 from models import emissions as em
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
+from models.validation import check_int
 
 __all__ = [
     "BPHMMGibbs",
@@ -100,6 +100,7 @@ class BPHMMGibbs(MCMCKernel):
 
     @property
     def default_fields(self):
+        """Fields of the kernel state that numpyro collects: the sites and the sweep stats."""
         return ("z", "info") + _STATS
 
     # -- conversions between numpyro's site dict and the sweep's state --------------------
@@ -180,6 +181,7 @@ class BPHMMGibbs(MCMCKernel):
     # -- MCMCKernel API --------------------------------------------------------------------
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        """The start state of a chain (numpyro's MCMCKernel API; over-dispersed by key)."""
         # Jitted because, run eagerly, the prototype trace and the start dispatch hundreds of
         # small ops one at a time (tens of seconds at 3 x 4000 frames). The kernel is a static
         # argument compared by (config, model), so chains and fits of one model share it.
@@ -267,6 +269,7 @@ class BPHMMGibbs(MCMCKernel):
         return self._finish(gs, sw.empty_info(dtype), values, data, rng_key, zero)
 
     def sample(self, state, model_args, model_kwargs):
+        """One sweep of every move (numpyro's MCMCKernel API)."""
         data = self._data(model_args, model_kwargs)
         if jnp.ndim(state.iteration) == 1:  # chain_method="vectorized": a batch of chains
             return jax.vmap(self._sweep_once, in_axes=(0, None))(state, data)
@@ -464,6 +467,7 @@ class BPHMMResult:
 
     @property
     def num_draws(self) -> int:
+        """Draws kept, over all chains."""
         return int(self.stats["log_joint"].size)
 
     def _point(self):

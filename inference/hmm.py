@@ -271,8 +271,8 @@ def _check_normalised(name: str, log_rows: np.ndarray) -> None:
     if np.isnan(log_rows).any() or np.isposinf(log_rows).any():
         bad = np.argwhere(np.isnan(log_rows) | np.isposinf(log_rows))[0]
         idx = ", ".join(str(int(i)) for i in bad)
-        raise ValueError(f"{name}[{idx}] is {log_rows[tuple(bad)]}; log-probabilities must be < +inf "
-                         "and not NaN")
+        raise ValueError(f"{name}[{idx}] is {log_rows[tuple(bad)]}; log-probabilities must be "
+                         "< +inf and not NaN")
     # Loose enough for rows normalised in float32.
     tol = 1e-6 if log_rows.dtype == np.float64 else 1e-3
     with np.errstate(divide="ignore"):
@@ -289,7 +289,8 @@ def _check_normalised(name: str, log_rows: np.ndarray) -> None:
 
 def _validate(log_init, log_trans, log_lik, mask):
     """Shape/dtype checks always; value checks when the inputs are concrete. Returns jnp arrays."""
-    log_init, log_trans, log_lik, mask = (jnp.asarray(a) for a in (log_init, log_trans, log_lik, mask))
+    log_init, log_trans, log_lik, mask = (jnp.asarray(a)
+                                          for a in (log_init, log_trans, log_lik, mask))
     if log_lik.ndim != 3:
         raise ValueError(f"log_lik must have shape [N, T, K], got shape {log_lik.shape}")
     num_seq, num_steps, num_states = log_lik.shape

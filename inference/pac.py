@@ -214,6 +214,7 @@ def count_transitions(states: Int[ArrayLike, "N T"], actions: Int[ArrayLike, "N 
       mask: optional bool `[N, T]` (True = observed). A transition t -> t+1 is counted only if
         both frames are observed, so padding and dropouts add nothing and values at masked
         frames (imputations, fill values) are never read.
+
     Returns:
       int32 `[A, S, S]` counts (`counts[a, s, s']` = number of s -a-> s' transitions).
     """
@@ -287,6 +288,7 @@ def estimate_transitions(counts: Int[ArrayLike, "A S S"], *, prior=None) -> Tran
       prior: optional Dirichlet pseudo-counts (scalar or broadcastable to `[A, S, S]`, >= 0):
         the posterior mean `(w + prior) / (w(s,a) + sum prior)` is returned instead. An explicit
         opt-in; `unvisited` still reports the rows no data reached.
+
     Returns:
       TransitionEstimate (float64 NumPy). Unvisited rows are NaN unless a positive prior fills
       them; nothing is filled silently.

@@ -1,0 +1,1 @@
+"""Models: the BP-HMM, emission families, the POMDP container, the driver-assistance testbed."""

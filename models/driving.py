@@ -30,10 +30,11 @@ measured against the truth.
 
 Randomness: every random function takes a `jax.random` key (an int seed is accepted and read as
 `jax.random.PRNGKey(seed)`); the key's data seeds a numpy `SeedSequence` whose spawned children
-are the named streams, one per draw (`models.rng.streams`). Same key, same data. The generators run on the host in
-numpy float64 (sequential loops and recurrences; this also avoids recompiling JAX's PRNG for
-every new shape), so they are not meant to be called under `jit`. Datasets come back as numpy
-arrays; floats are cast to JAX's default dtype (float32, or float64 under `jax_enable_x64`).
+are the named streams, one per draw (`models.rng.streams`). Same key, same data. The generators
+run on the host in numpy float64 (sequential loops and recurrences; this also avoids
+recompiling JAX's PRNG for every new shape), so they are not meant to be called under `jit`.
+Datasets come back as numpy arrays; floats are cast to JAX's default dtype (float32, or float64
+under `jax_enable_x64`).
 """
 
 from __future__ import annotations
@@ -197,21 +198,26 @@ class TestbedConfig:
 
     @property
     def epoch_s(self) -> float:
+        """Length of a decision epoch in seconds."""
         return self.epoch_frames / self.frame_rate
 
     @property
     def travel_frames(self) -> int:
+        """Frames a pose change takes (at least one)."""
         return max(1, round(self.travel_s * self.frame_rate))
 
     @property
     def num_states(self) -> int:
+        """Size of the product space: behaviours x lanes x front vehicle."""
         return len(BEHAVIOURS) * self.num_lanes * 2
 
     @property
     def middle_lane(self) -> int:
+        """The lane a drive starts in."""
         return self.num_lanes // 2 if self.start_lane is None else self.start_lane
 
     def replace(self, **changes) -> TestbedConfig:
+        """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -242,6 +248,7 @@ def split_state(s, config: TestbedConfig = DEFAULT_CONFIG):
 
 
 def state_names(config: TestbedConfig = DEFAULT_CONFIG) -> tuple:
+    """Names `behaviour|laneL|front|clear` of the product states, in index order."""
     return tuple(f"{d}|lane{lane}|{'front' if f else 'clear'}"
                  for d in BEHAVIOURS for lane in range(config.num_lanes) for f in (0, 1))
 
@@ -574,7 +581,10 @@ def demonstrations(key, config: TestbedConfig = DEFAULT_CONFIG, num_sequences: i
     states, actions, missing = np.stack(states), np.stack(actions), np.stack(missing)
     behaviour, lane, front = split_state(states, config)
     epoch = np.arange(num_frames) // config.epoch_frames
-    per_frame = lambda x: x[:, epoch].astype(np.int32)
+
+    def per_frame(x):
+        return x[:, epoch].astype(np.int32)
+
     return Demonstrations(
         y=np.stack(ys).astype(_float_dtype()), mask=~missing.any(axis=-1),
         behaviour=per_frame(behaviour), lane=per_frame(lane), front=per_frame(front),

@@ -125,14 +125,17 @@ class POMDP:
     # -- sizes and derived arrays ---------------------------------------------------------
     @property
     def num_states(self) -> int:
+        """S."""
         return int(self.T.shape[1])
 
     @property
     def num_actions(self) -> int:
+        """A."""
         return int(self.T.shape[0])
 
     @property
     def num_obs(self) -> int:
+        """O."""
         return int(self.E.shape[-1])
 
     @property
@@ -213,6 +216,7 @@ def product_observation(E_D, num_lanes: int, num_env: int) -> np.ndarray:
 
     Args:
       E_D: `[S_D, O_D]` (or `[A, S_D, O_D]`) confusion matrix of the driver behaviour.
+
     Returns:
       `[S, O]` (or `[A, S, O]`) with `O = O_D x S_R x S_E` flattened like the states,
       `E[(d, l, e), (od, l', e')] = E_D[d, od] [l == l'] [e == e']`.

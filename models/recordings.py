@@ -157,8 +157,8 @@ def save_recordings(path, rec: Recordings) -> Path:
     labels = rec.labels
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".npz":
-        arrays = {"y": y, "mask": mask, "lengths": lengths, "columns": np.asarray(rec.columns, dtype=str),
-                      "sequence_ids": ids}
+        arrays = {"y": y, "mask": mask, "lengths": lengths,
+                  "columns": np.asarray(rec.columns, dtype=str), "sequence_ids": ids}
         arrays.update({k: np.asarray(v) for k, v in labels.items()})
         with open(path, "wb") as fh:
             np.savez(fh, **arrays)
@@ -186,9 +186,11 @@ class Standardiser(NamedTuple):
     std: np.ndarray
 
     def transform(self, y):
+        """Standardise: (y - mean) / std."""
         return (np.asarray(y) - self.mean) / self.std
 
     def inverse(self, z):
+        """Undo `transform`."""
         return np.asarray(z) * self.std + self.mean
 
 

@@ -116,7 +116,10 @@ def test_evaluate_gradient_matches_finite_differences(x64):
     rng = np.random.default_rng(3)
     m = random_pomdp(rng, S=3, A=2, O=2)
     acts = tuple(rng.integers(0, 2, size=(2,) * (t + 1)) for t in range(3))
-    f = lambda T: evaluate_policy(dataclasses.replace(m, T=T), acts)
+
+    def f(T):
+        return evaluate_policy(dataclasses.replace(m, T=T), acts)
+
     T = jnp.asarray(m.T)
     g = jax.grad(f)(T)
     direction = jnp.asarray(rng.normal(size=T.shape))
@@ -216,7 +219,8 @@ def test_belief_set_and_expansion_draw_from_different_streams():
     rng = streams(jax.random.PRNGKey(4), ("beliefs", "expansion"))
     assert rng["beliefs"].random(4).tolist() != rng["expansion"].random(4).tolist()
     again = streams(jax.random.PRNGKey(4), ("beliefs", "expansion"))["beliefs"].random(4)
-    assert again.tolist() == streams(jax.random.PRNGKey(4), ("beliefs",))["beliefs"].random(4).tolist()
+    alone = streams(jax.random.PRNGKey(4), ("beliefs",))["beliefs"].random(4)
+    assert again.tolist() == alone.tolist()
 
 
 @pytest.mark.parametrize("convention", ["observe_first", "act_first"])

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from models.pomdp import (
-    POMDP,
     from_cassandra,
     product_observation,
     product_space_names,

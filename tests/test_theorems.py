@@ -79,7 +79,8 @@ def test_theorems_hold_on_random_instances(x64):
 
 
 def test_run_tiny_writes_outputs(tmp_path, monkeypatch):
-    monkeypatch.setitem(tb.SETTINGS, "tiny", {"configs": [(2, 2, 2, 2)], "instances": 1, "steps": 5})
+    monkeypatch.setitem(tb.SETTINGS, "tiny",
+                        {"configs": [(2, 2, 2, 2)], "instances": 1, "steps": 5})
     out = tb.run(scale="tiny", seed=0, out_dir=tmp_path)
     for name in tb.OUTPUTS:
         assert (tmp_path / f"{name}.png").exists() and (tmp_path / f"{name}.json").exists()

@@ -50,8 +50,8 @@ def _sawtooth(query, points, values, corners):
     """
     base = query @ corners
     gain = jnp.minimum(values - points @ corners, 0.0)  # <= 0 when the point improves
-    ratio = jnp.where(points[None] > 0, query[:, None, :] / jnp.where(points > 0, points, 1.0)[None],
-                      jnp.inf)
+    safe_points = jnp.where(points > 0, points, 1.0)
+    ratio = jnp.where(points[None] > 0, query[:, None, :] / safe_points[None], jnp.inf)
     phi = ratio.min(axis=-1)  # [n, m], largest c with c * b_i <= query
     return base + jnp.minimum(0.0, (phi * gain[None]).min(axis=1))
 

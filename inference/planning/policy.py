@@ -45,10 +45,12 @@ class PolicyGraph(NamedTuple):
 
     @property
     def horizon(self) -> int:
+        """Number of decision stages H."""
         return len(self.actions)
 
     @property
     def convention(self) -> str:
+        """"observe_first" when `start` is indexed by the first observation, else "act_first"."""
         return "act_first" if np.ndim(self.start) == 0 else "observe_first"
 
     def act(self, history: Sequence[int]) -> int:
@@ -101,10 +103,12 @@ class AlphaPolicy(NamedTuple):
 
     @property
     def horizon(self) -> int:
+        """Number of decision stages H."""
         return len(self.actions)
 
     @property
     def graph(self) -> PolicyGraph:
+        """The same policy as a `PolicyGraph`."""
         return policy_graph_from_alpha_policy(self)
 
     def act(self, history: Sequence[int]) -> int:
@@ -137,9 +141,11 @@ class Plan(NamedTuple):
 
     @property
     def graph(self) -> PolicyGraph:
+        """The plan's policy as a `PolicyGraph`."""
         return as_policy_graph(self)
 
     def act(self, history: Sequence[int]) -> int:
+        """The action after the observation history `o_1..o_t` (observe-first)."""
         if self.tree is not None:
             history = tuple(history)
             t = len(history) - 1 if self.convention == "observe_first" else len(history)
@@ -203,7 +209,8 @@ def check_graph(graph: PolicyGraph, num_actions: int, num_obs: int) -> None:
     for t, acts in enumerate(graph.actions):
         acts = np.asarray(acts)
         if acts.ndim != 1 or acts.min() < 0 or acts.max() >= num_actions:
-            raise ValueError(f"graph.actions[{t}] must be a vector of actions in [0, {num_actions})")
+            raise ValueError(f"graph.actions[{t}] must be a vector of actions in "
+                             f"[0, {num_actions})")
     if start.min() < 0 or start.max() >= len(graph.actions[0]):
         raise ValueError(f"graph.start must hold nodes in [0, {len(graph.actions[0])})")
     if len(graph.successors) != graph.horizon - 1:

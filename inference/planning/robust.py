@@ -49,7 +49,7 @@ __all__ = [
 
 @jax.jit(static_argnames="maximise")
 def interval_extreme(lower, upper, values, *, maximise: bool = False):
-    """min (or max) of sum_i x_i v_i over {lower <= x <= upper, sum x = 1}, batched on the last axis.
+    """min (or max) of sum_i x_i v_i over {lower <= x <= upper, sum x = 1}, batched (last axis).
 
     The LP's solution is greedy: start from `lower` and pour the remaining mass into the cheapest
     (dearest) entries first, each up to its upper bound. Requires sum(lower) <= 1 <= sum(upper).

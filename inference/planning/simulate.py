@@ -37,6 +37,8 @@ def belief_update(pomdp: POMDP, b, a, o):
 
 
 class RolloutResult(NamedTuple):
+    """Monte Carlo estimate of a policy's value: mean return, its standard error, episodes."""
+
     mean: float
     stderr: float
     returns: jax.Array
@@ -53,6 +55,7 @@ def rollout(key, true_pomdp: POMDP, policy, horizon: int, num_episodes: int, *,
       horizon: steps to simulate (at most the policy's horizon).
       observe: optional `observe(key, states[n]) -> obs[n]` replacing draws from the true
         model's E (e.g. decoding simulated sensor data).
+
     Returns:
       RolloutResult(mean, stderr = std / sqrt(n), returns[n]).
     """

@@ -48,6 +48,7 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
       key: a jax key or an int seed for the point-based belief set (default: seed 0, i.e.
         `PRNGKey(0)`; same key, same plan). The other methods are deterministic and ignore it.
       max_tree_nodes: a tree is returned when it has at most this many nodes.
+
     Returns:
       Plan with the exact value of the returned policy (`value`) and an upper bound on the
       optimum (`upper`, equal to `value` for the exact methods).
