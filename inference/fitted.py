@@ -211,7 +211,7 @@ def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
 
 def _draw_log_lik(fam, params, active, y, mask):
     """[N, T, L] frame log-likelihoods of one draw, -inf at inactive features."""
-    ll = fam.log_lik(params, y, mask)
+    ll = fam.log_likelihood(params, y, mask)
     return jnp.where(active[None, None], ll, -jnp.inf)
 
 

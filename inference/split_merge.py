@@ -178,7 +178,7 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
                       jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
 
     def launch(code, _):
-        ll = fam.log_lik(point(code), data.y, data.mask)
+        ll = fam.log_likelihood(point(code), data.y, data.mask)
         new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
         return jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32), None
 
@@ -216,7 +216,7 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, e
             provisional))
         params = point(jax.tree.map(jnp.add, allocated, pending))
         y_s, mask_s = data.y[s][None], data.mask[s][None]
-        ll = fam.log_lik(params, y_s, mask_s)[0]  # [T, 2]
+        ll = fam.log_likelihood(params, y_s, mask_s)[0]  # [T, 2]
         e = jnp.where((data.usable[s] & merged[s])[:, None], ll, 0.0)
         e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
         e = e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))

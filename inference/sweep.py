@@ -116,45 +116,20 @@ def empty_info(dtype) -> SweepInfo:
 
 
 class EmissionFamily:
-    """The Gaussian (NIW) or VAR (MNIW) family of a config, as array-in / array-out methods."""
+    """A config's emission family (``config.emission_family()``, the fast paths of
+    :class:`models.emissions.EmissionFamily`: ``usable``, ``log_likelihood``, ``stats``,
+    ``posterior``, ``sample``, ``log_prob``, ``log_marginal``, ``point``, ``params_cls``) with
+    the config's prior."""
 
     def __init__(self, config: BPHMMConfig):
         self.config = config
+        self.family = config.emission_family()
         self.gaussian = config.emission == "gaussian"
-        self.params_cls = em.GaussianParams if self.gaussian else em.ARParams
 
-    def usable(self, mask):
-        """[N, T] frames with a likelihood."""
-        return mask if self.gaussian else em._ar_mask(mask, self.config.ar_order)
-
-    def log_lik(self, params, y, mask):
-        """[N, T, K] log-likelihood of every frame under every state (0 at unusable frames)."""
-        if self.gaussian:
-            return em._gaussian_log_likelihood(params, y, mask)
-        return em._ar_log_likelihood(params, y, mask, self.config.ar_order, self.config.ar_bias)
-
-    def stats(self, y, mask, z, num_states):
-        """Sufficient statistics of the usable frames of each state (z outside 0..K-1: none)."""
-        if self.gaussian:
-            return em._gaussian_stats(y, mask, z, num_states)
-        return em._ar_stats(y, mask, z, num_states, self.config.ar_order, self.config.ar_bias)
-
-    def posterior(self, prior, stats):
-        return (em._niw_posterior if self.gaussian else em._mniw_posterior)(prior, stats)
-
-    def sample(self, key, post):
-        return (em._sample_niw if self.gaussian else em._sample_mniw)(key, post)
-
-    def log_prob(self, params, prior):
-        return (em._niw_log_prob if self.gaussian else em._mniw_log_prob)(params, prior)
-
-    def log_marginal(self, prior, post):
-        """Log marginal likelihood of the frames behind ``post`` (parameters integrated out)."""
-        return (em._niw_log_marginal if self.gaussian else em._mniw_log_marginal)(prior, post)
-
-    def point(self, post):
-        """Plug-in parameters of a posterior (its mean / mode), used to build proposals."""
-        return (em._niw_point if self.gaussian else em._mniw_point)(post)
+    def __getattr__(self, name):
+        if name == "family":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.family, name)
 
     def prior(self, data, num):
         """The emission prior (set from ``data`` where the config says so), ``num`` states."""
@@ -361,7 +336,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
                           jnp.log1p(-rho) + fam.log_prob(theta, post)[0])
 
     ll_i = ll_t[:, i]  # [T, L]
-    col = fam.log_lik(theta_new, y_i, mask_i)[0, :, 0]
+    col = fam.log_likelihood(theta_new, y_i, mask_i)[0, :, 0]
     ll_i_new = ll_i.at[:, k].set(jnp.where(birth, col, ll_i[:, k]))
     f_i_new = f[i].at[k].set(birth)
     marg_new = marginal(f_i_new[None], eta[i][None], ll_i_new[:, None])[0]
@@ -541,7 +516,7 @@ def ibp_mass_posterior(omega, prior):
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters."""
-    ll_t = jnp.swapaxes(fam.log_lik(state.emission, data.y, data.mask), 0, 1)
+    ll_t = jnp.swapaxes(fam.log_likelihood(state.emission, data.y, data.mask), 0, 1)
     return state._replace(log_lik=ll_t, log_marginal=marginal(
         state.features, state.transition_weights, ll_t))
 
@@ -552,7 +527,6 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     from inference import split_merge  # imports this module's collapsed densities
 
     moves = config.moves
-    num_seq, num_frames, dim = data.y.shape
     num_feat = config.num_features
     dtype = state.log_marginal.dtype
     (k_feat, k_birth, k_z, k_split, k_hyper, k_draws, k_theta) = jax.random.split(key, 7)

@@ -218,6 +218,12 @@ class BPHMMConfig:
             return self.prior_cov_from
         return "data" if self.emission == "gaussian" else "first_differences"
 
+    def emission_family(self) -> em.EmissionFamily:
+        """The emission family object (``models.emissions``) of this config."""
+        if self.emission == "gaussian":
+            return em.GaussianFamily()
+        return em.VARFamily(self.ar_order, self.ar_bias)
+
     def emission_prior(self, dim: int, dtype=None, y=None, mask=None):
         """The shared (unbatched) NIW or MNIW prior of the emission parameters.
 
@@ -267,7 +273,7 @@ def pooled_var_fit(y, mask, order, bias):
     ``prior_coef_from = "data"``."""
     y = jnp.asarray(y)
     mask = jnp.ones(y.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
-    stats = em._ar_stats(y, mask, jnp.zeros(mask.shape, jnp.int32), 1, order, bias)
+    stats = em.VARFamily(order, bias).stats(y, mask, jnp.zeros(mask.shape, jnp.int32), 1)
     sxx, syx = stats.sum_xx[0], stats.sum_yx[0]
     ridge = 1e-6 * jnp.trace(sxx) / sxx.shape[0] + jnp.finfo(y.dtype).tiny
     return jnp.linalg.solve(sxx + ridge * jnp.eye(sxx.shape[0], dtype=sxx.dtype), syx.T).T
@@ -324,10 +330,10 @@ class InverseWishart(dist.Distribution):
         shape = tuple(sample_shape) + self.batch_shape
         dof = jnp.broadcast_to(self.dof, shape)
         scale = jnp.broadcast_to(self.scale, shape + self.event_shape)
-        return em._sample_inv_wishart(key, dof, scale)
+        return em.inv_wishart_draw(key, dof, scale)[0]
 
     def log_prob(self, value):
-        return em._inv_wishart_log_prob(value, self.dof, self.scale)
+        return em.inv_wishart_log_prob(value, self.dof, self.scale)
 
 
 class FeatureMarkovChain(dist.Distribution):
@@ -457,7 +463,7 @@ class AREmissions(dist.Distribution):
             raise NotImplementedError("AREmissions.sample supports sample_shape=() only")
         num_seq, num_frames = self.states.shape
         d, r = self.coef.shape[-2], self.order
-        usable = em._ar_mask(self.mask, r)
+        usable = em.VARFamily(r).usable(self.mask)
         chol = _gather_chol(self.state_cov, self.states)
         noise = jnp.einsum("ntij,ntj->nti", chol,
                            jax.random.normal(key, (num_seq, num_frames, d), self.coef.dtype))
@@ -481,8 +487,8 @@ class AREmissions(dist.Distribution):
 
     def log_prob(self, value):
         y = jnp.where(self.mask[..., None], value, 0.0)
-        x = em._lagged_design(y, self.order, self.bias)
-        usable = em._ar_mask(self.mask, self.order)
+        family = em.VARFamily(self.order, self.bias)
+        x, usable = family.design(y), family.usable(self.mask)
         pred = jnp.einsum("ntdp,ntp->ntd", self.coef[self.states], x)
         return _masked_mvn(y - pred, _gather_chol(self.state_cov, self.states), usable)
 

@@ -1,4 +1,4 @@
-"""Tests of models/emissions.py: likelihoods, statistics, conjugate updates, exact draws.
+"""Tests of models/emissions/: likelihoods, statistics, conjugate updates, exact draws.
 
 Exactness tests run in float64 (the `x64` fixture of conftest.py) at 1e-6 against scipy or
 plain numpy loops. Stochastic tests use 20000 draws: moment checks allow 5 Monte Carlo
@@ -207,10 +207,10 @@ def test_log_likelihood_memory_is_bounded_in_states():
         return max(sizes)
 
     z = jnp.zeros((n, t), jnp.int32)
-    for jpr in (jax.make_jaxpr(em._gaussian_log_likelihood)(gp, y, mask),
-                jax.make_jaxpr(lambda p, y, m: em._ar_log_likelihood(p, y, m, 2, False))(
-                    ap, y, mask),
-                jax.make_jaxpr(lambda y, m, z: em._ar_stats(y, m, z, k, 2, False))(y, mask, z)):
+    gauss, var = em.GaussianFamily(), em.VARFamily(2)
+    for jpr in (jax.make_jaxpr(gauss.log_likelihood)(gp, y, mask),
+                jax.make_jaxpr(var.log_likelihood)(ap, y, mask),
+                jax.make_jaxpr(lambda y, m, z: var.stats(y, m, z, k))(y, mask, z)):
         assert largest(jpr.jaxpr) < n * t * k * d
 
 

@@ -563,12 +563,12 @@ def birth_death_exact(num_draws, seed, move=None):
 
     def one(key, mean, var, f):
         params = fam.params_cls(mean[:, None], var[:, None, None])
-        ll_t = jnp.swapaxes(fam.log_lik(params, data.y, data.mask), 0, 1)
+        ll_t = jnp.swapaxes(fam.log_likelihood(params, data.y, data.mask), 0, 1)
         carry = (params, f, sw.marginal(f, eta_j, ll_t), ll_t)
         (params, f, cur, ll_t), tries, accepts = move(key, 1, carry, eta_j, data, prior1, fam,
                                                       config, jnp.asarray(mass))
         # The caches follow the new state.
-        ll_fresh = jnp.swapaxes(fam.log_lik(params, data.y, data.mask), 0, 1)
+        ll_fresh = jnp.swapaxes(fam.log_likelihood(params, data.y, data.mask), 0, 1)
         cache_err = jnp.maximum(
             jnp.max(jnp.abs(jnp.where(f[None], ll_t - ll_fresh, 0.0))),
             jnp.max(jnp.abs(cur - sw.marginal(f, eta_j, ll_fresh))))
@@ -646,7 +646,7 @@ def birth_death_counting(num_draws, seed, move=None):
 
     def one(key, theta, f):
         params = fam.params_cls(theta[:, :1], theta[:, 1, None, None])
-        ll_t = jnp.swapaxes(fam.log_lik(params, data.y, data.mask), 0, 1)
+        ll_t = jnp.swapaxes(fam.log_likelihood(params, data.y, data.mask), 0, 1)
         params, f, _, _, tries, accepts = move(key, params, f, sw.marginal(f, eta, ll_t), eta,
                                                ll_t, data, prior1, fam, config,
                                                jnp.asarray(mass))
@@ -703,7 +703,7 @@ def test_spurious_unique_feature_dies():
                             jnp.asarray([y.var(), window.var(), 1.0])[:, None, None])
     f = jnp.asarray([[True, True, False]])
     eta = jnp.ones((1, num_feat, num_feat)) + 10.0 * jnp.eye(num_feat)
-    ll_t = jnp.swapaxes(fam.log_lik(params, data.y, data.mask), 0, 1)
+    ll_t = jnp.swapaxes(fam.log_likelihood(params, data.y, data.mask), 0, 1)
     cur = sw.marginal(f, eta, ll_t)
     # The spurious feature lowers the marginal likelihood: the data do not want it.
     assert float(sw.marginal(f.at[0, 1].set(False), eta, ll_t)[0]) > float(cur[0])
