@@ -14,8 +14,10 @@ Decision rule details:
 - ties (probability zero for continuous frames) go to the lowest state index (`argmax`).
 
 AR emissions (BP-AR-HMM). The likelihood of a frame depends on its lags, so the rule decodes a
-frame *given its observed lags* `x_t = (y_{t-1}, ..., y_{t-r})`:
-`o(t) = argmax_k N(y_t; sum_j A_{j,k} y_{t-j} + b_k, Sigma_k)` (`ml_decode_ar`). Its confusion
+frame *given its observed lags* `(y_{t-1}, ..., y_{t-r})`:
+`o(t) = argmax_k N(y_t; coef_k x_t, Sigma_k)` (`ml_decode_ar`), with the parameters in the
+layout of `models.emissions` (`ARParams.coef[K, D, P]`, design `x_t = [y_{t-1}, ..., y_{t-r},
+(1)]`, so `coef_k x_t = sum_j A_{j,k} y_{t-j} + b_k`; see `models.emissions.var`). Its confusion
 matrix is not a property of the parameters alone: it depends on where the lags are. The Monte
 Carlo estimate `observation_matrix_ar` is therefore *conditional on a lag distribution supplied
 by the user*: for true state i, a lag window is drawn uniformly from `lags[i]` (for instance the
@@ -35,11 +37,13 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
+from models.emissions import ARParams, VARFamily
+
 __all__ = [
+    "MISSING",
     "ObservationMatrix",
     "binomial_interval",
     "gaussian_log_likelihoods",
-    "MISSING",
     "ml_decode",
     "ml_decode_ar",
     "observation_matrix",
@@ -112,11 +116,12 @@ def _ml_decode(y, means, covs):
     return jnp.where(jnp.all(jnp.isfinite(y), axis=-1), decoded, MISSING)
 
 
-@jax.jit
-def _ml_decode_ar(y, lags, coefs, offsets, covs):
+@partial(jax.jit, static_argnames=("bias",))
+def _ml_decode_ar(y, lags, coef, covs, bias):
     _, inv_chol, half_logdet = _precision_factors(covs)
-    # mean_k = sum_j A_{j,k} y_{t-j} + b_k for every state k: [..., K, D]
-    pred = jnp.einsum("krij,...rj->...ki", coefs, lags) + offsets
+    # mean_k = coef_k x for every state k: [..., K, D]
+    x = VARFamily(lags.shape[-2], bias).window_design(lags)
+    pred = jnp.einsum("kdp,...p->...kd", coef, x)
     log_lik = _log_lik_from_residuals(y[..., None, :] - pred, inv_chol, half_logdet)
     decoded = jnp.argmax(log_lik, axis=-1).astype(jnp.int32)
     finite = jnp.all(jnp.isfinite(y), axis=-1) & jnp.all(jnp.isfinite(lags), axis=(-2, -1))
@@ -194,18 +199,19 @@ def _gaussian_counts(key, means, covs, num_samples, chunk_size):
     return _chunk_counts(num_states, score_chunk, _fast_key(key), num_samples, chunk_size)
 
 
-@partial(jax.jit, static_argnames=("num_samples", "chunk_size"))
-def _ar_counts(key, lag_pool, pool_sizes, coefs, offsets, covs, num_samples, chunk_size):
+@partial(jax.jit, static_argnames=("bias", "num_samples", "chunk_size"))
+def _ar_counts(key, lag_pool, pool_sizes, coef, covs, bias, num_samples, chunk_size):
     """AR counts `[K, K]`; `lag_pool[K, M, r, D]` padded, `pool_sizes[K]` valid windows."""
-    num_states, _, _, dim = lag_pool.shape
+    num_states, _, order, dim = lag_pool.shape
     chol, inv_chol, half_logdet = _precision_factors(covs)
+    family = VARFamily(order, bias)
 
     def score_chunk(key_c):
         key_idx, key_noise = jax.random.split(key_c)
         idx = jax.random.randint(key_idx, (num_states, chunk_size), 0, pool_sizes[:, None])
         lags = jnp.take_along_axis(lag_pool, idx[:, :, None, None], axis=1)  # [K, C, r, D]
-        pred = jnp.einsum("krij,scrj->scki", coefs, lags) + offsets  # [K_true, C, K, D]
-        z = jax.random.normal(key_noise, (num_states, chunk_size, dim), dtype=coefs.dtype)
+        pred = jnp.einsum("kdp,scp->sckd", coef, family.window_design(lags))  # [K_true, C, K, D]
+        z = jax.random.normal(key_noise, (num_states, chunk_size, dim), dtype=coef.dtype)
         true_pred = pred[jnp.arange(num_states), :, jnp.arange(num_states)]  # [K_true, C, D]
         y = true_pred + jnp.einsum("sij,scj->sci", chol, z)
         return _log_lik_from_residuals(y[:, :, None, :] - pred, inv_chol, half_logdet)
@@ -399,57 +405,59 @@ def observation_matrix(
     return _summarise(counts, num_samples, means.dtype, confidence, method, simultaneous)
 
 
-def _check_ar_params(coefs, covs, offsets):
-    coefs = _float_array(coefs)
-    if coefs.ndim != 4 or coefs.shape[-1] != coefs.shape[-2]:
-        raise ValueError(f"coefs must have shape [K, r, D, D], got {coefs.shape}")
-    num_states, _, dim, _ = coefs.shape
-    covs = _float_array(covs)
-    dtype = jnp.result_type(coefs.dtype, covs.dtype)
-    coefs, covs = coefs.astype(dtype), covs.astype(dtype)
+def _check_ar_params(params, bias):
+    """`ARParams` in the layout of `models.emissions` -> (coef, covs, order)."""
+    if not isinstance(bias, (bool, np.bool_)):
+        raise TypeError(f"bias must be a bool, got {bias!r}")
+    coef, covs = (_float_array(a) for a in params)
+    dtype = jnp.result_type(coef.dtype, covs.dtype)
+    coef, covs = coef.astype(dtype), covs.astype(dtype)
+    if coef.ndim != 3:
+        raise ValueError(f"params.coef must have shape [K, D, P], got {coef.shape}")
+    num_states, dim, p = coef.shape
+    order, rest = divmod(p - int(bias), dim)
+    if order < 1 or rest:
+        raise ValueError(f"params.coef has P = {p} columns; it must be D * r + bias = "
+                         f"{dim} * r + {int(bias)} for an order r >= 1")
     if covs.shape != (num_states, dim, dim):
-        raise ValueError(f"covs must have shape {(num_states, dim, dim)}, got {covs.shape}")
-    _check_covs(covs, "covs")
-    if offsets is None:
-        offsets = jnp.zeros((num_states, dim), dtype)
-    offsets = jnp.asarray(offsets, dtype)
-    if offsets.shape != (num_states, dim):
-        raise ValueError(f"offsets must have shape {(num_states, dim)}, got {offsets.shape}")
-    if not np.all(np.isfinite(np.asarray(coefs))) or not np.all(np.isfinite(np.asarray(offsets))):
-        raise ValueError("coefs and offsets must be finite")
-    return coefs, covs, offsets
+        raise ValueError(f"params.cov must have shape {(num_states, dim, dim)}, got {covs.shape}")
+    _check_covs(covs, "params.cov")
+    if not np.all(np.isfinite(np.asarray(coef))):
+        raise ValueError("params.coef must be finite")
+    return coef, covs, order
 
 
-def ml_decode_ar(y, lags, coefs, covs, *, offsets=None):
+def ml_decode_ar(y, lags, params: ARParams, *, bias: bool = False):
     """ML rule for VAR(r) emissions, decoding a frame given its observed lags.
 
-    `o = argmax_k N(y; sum_j A_{j,k} y_{t-j} + b_k, Sigma_k)`.
+    `o = argmax_k N(y; coef_k x, Sigma_k)`, `x = [y_{t-1}, ..., y_{t-r}, (1)]`.
 
     Args:
       y: `[..., D]` frames. lags: `[..., r, D]`, `lags[..., j-1, :] = y_{t-j}`.
-      coefs: `[K, r, D, D]`, `coefs[k, j-1] = A_{j,k}`. covs: `[K, D, D]` innovation covariances.
-      offsets: optional `[K, D]` intercepts `b_k` (default zero).
+      params: `models.emissions.ARParams`: `coef[K, D, P]` with `P = D r + bias` lag-major
+        columns (`coef[k, :, (j-1) D : j D] = A_{j,k}`, the intercept `b_k` last if `bias`),
+        as `models.emissions.lagged_design` builds them; `cov[K, D, D]` innovation covariances.
+      bias: whether `coef` has the intercept column (`BPHMMConfig.ar_bias`).
     Returns: int32 `[...]`; `MISSING` (-1) where the frame or one of its lags is not finite.
     """
-    coefs, covs, offsets = _check_ar_params(coefs, covs, offsets)
-    _, order, dim, _ = coefs.shape
-    y = jnp.asarray(y, coefs.dtype)
-    lags = jnp.asarray(lags, coefs.dtype)
+    coef, covs, order = _check_ar_params(params, bias)
+    dim = coef.shape[1]
+    y = jnp.asarray(y, coef.dtype)
+    lags = jnp.asarray(lags, coef.dtype)
     if y.ndim < 1 or y.shape[-1] != dim:
         raise ValueError(f"y must have shape [..., D] with D = {dim}, got {y.shape}")
     if lags.shape != y.shape[:-1] + (order, dim):
         raise ValueError(f"lags must have shape {y.shape[:-1] + (order, dim)}, got {lags.shape}")
-    return _ml_decode_ar(y, lags, coefs, offsets, covs)
+    return _ml_decode_ar(y, lags, coef, covs, bool(bias))
 
 
 def observation_matrix_ar(
     key,
     lags: Sequence,
-    coefs,
-    covs,
+    params: ARParams,
     num_samples: int = 10**6,
     *,
-    offsets=None,
+    bias: bool = False,
     chunk_size: int | None = None,
     confidence: float = 0.95,
     method: str = "wilson",
@@ -458,18 +466,18 @@ def observation_matrix_ar(
     """Monte Carlo confusion matrix of `ml_decode_ar`, conditional on a lag distribution.
 
     For true state i each draw picks a lag window uniformly from `lags[i]`, draws
-    `y ~ N(A_i x + b_i, Sigma_i)` and decodes it given `x`. So `probs[i, j]` estimates
+    `y ~ N(coef_i x, Sigma_i)` and decodes it given `x`. So `probs[i, j]` estimates
     `E_x[P(decode j | state i, lags x)]` with `x` from the user's empirical distribution
     (e.g. the windows preceding the frames segmented as state i).
 
     Args:
       lags: sequence of K arrays, `lags[i]` of shape `[M_i, r, D]` (M_i >= 1, finite), or one
         array `[K, M, r, D]`.
-      coefs, covs, offsets: as in `ml_decode_ar`.
+      params, bias: as in `ml_decode_ar`.
       num_samples, chunk_size, confidence, method, simultaneous: as in `observation_matrix`.
     """
-    coefs, covs, offsets = _check_ar_params(coefs, covs, offsets)
-    num_states, order, dim, _ = coefs.shape
+    coef, covs, order = _check_ar_params(params, bias)
+    num_states, dim, _ = coef.shape
     if len(lags) != num_states:
         raise ValueError(f"lags must hold one lag pool per state ({num_states}), got {len(lags)}")
     pools = []
@@ -492,12 +500,12 @@ def observation_matrix_ar(
     )
     counts = _ar_counts(
         key,
-        jnp.asarray(padded, coefs.dtype),
+        jnp.asarray(padded, coef.dtype),
         jnp.asarray(sizes, jnp.int32),
-        coefs,
-        offsets,
+        coef,
         covs,
+        bool(bias),
         num_samples,
         chunk_size,
     )
-    return _summarise(counts, num_samples, coefs.dtype, confidence, method, simultaneous)
+    return _summarise(counts, num_samples, coef.dtype, confidence, method, simultaneous)

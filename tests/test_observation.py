@@ -17,6 +17,7 @@ from inference.observation import (
     observation_matrix,
     observation_matrix_ar,
 )
+from models.emissions import ARParams, lagged_design
 
 
 def _two_gaussians(d=1.0, sigma=1.0):
@@ -64,26 +65,35 @@ def test_frames_that_are_not_finite_decode_to_missing_not_to_a_state():
     covs = jnp.broadcast_to(jnp.eye(2), (2, 2, 2))
     y = jnp.array([[0.1, 0.0], [jnp.nan, 3.0], [3.0, jnp.inf], [2.9, 3.1]])
     np.testing.assert_array_equal(np.asarray(ml_decode(y, means, covs)), [0, MISSING, MISSING, 1])
-    coefs = jnp.zeros((2, 1, 2, 2))
+    coef = jnp.concatenate([jnp.zeros((2, 2, 2)), means[..., None]], -1)  # intercepts only
     lags = jnp.array([[[0.0, 0.0]], [[0.0, 0.0]], [[jnp.nan, 0.0]], [[0.0, 0.0]]])
     y = y.at[2].set(jnp.array([3.0, 3.0]))
-    got = ml_decode_ar(y, lags, coefs, covs, offsets=means)
+    got = ml_decode_ar(y, lags, ARParams(coef, covs), bias=True)
     np.testing.assert_array_equal(np.asarray(got), [0, MISSING, MISSING, 1])
     assert MISSING == -1
 
 
-def test_ar_decode_reduces_to_gaussian_given_lags():
+@pytest.mark.parametrize("bias", [False, True])
+def test_ar_decode_reduces_to_gaussian_given_lags(bias):
+    """The coef[K, D, P] layout of models.emissions: lag-major blocks A_j, intercept last."""
     rng = np.random.default_rng(1)
     num_states, order, dim = 3, 2, 2
-    coefs = rng.normal(size=(num_states, order, dim, dim)) * 0.5
-    offsets = rng.normal(size=(num_states, dim))
+    blocks = rng.normal(size=(num_states, order, dim, dim)) * 0.5  # blocks[k, j-1] = A_{j,k}
+    offsets = rng.normal(size=(num_states, dim)) if bias else np.zeros((num_states, dim))
+    coef = np.concatenate([blocks[:, j] for j in range(order)]
+                          + ([offsets[..., None]] if bias else []), axis=-1)
     _, covs = _random_params(rng, num_states, dim)
-    lags = rng.normal(size=(order, dim))
+    lags = rng.normal(size=(order, dim))  # lags[j-1] = y_{t-j}
     y = rng.normal(size=(50, dim)) * 2
-    means = np.einsum("krij,rj->ki", coefs, lags) + offsets
+    means = np.stack([sum(blocks[k, j] @ lags[j] for j in range(order)) + offsets[k]
+                      for k in range(num_states)])
+    # The same lags as a row of the sampler's design, at frame t = order.
+    seq = np.concatenate([lags[::-1], np.zeros((1, dim))])[None]
+    x = np.asarray(lagged_design(seq, order, bias=bias))[0, order]
+    np.testing.assert_allclose(coef @ x, means, rtol=1e-6, atol=1e-6)
     with jax.enable_x64(True):
-        got = ml_decode_ar(y, np.broadcast_to(lags, (50, order, dim)), coefs, covs,
-                           offsets=offsets)
+        got = ml_decode_ar(y, np.broadcast_to(lags, (50, order, dim)), ARParams(coef, covs),
+                           bias=bias)
         want = ml_decode(y, means, covs)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
@@ -191,10 +201,9 @@ def test_ar_matrix_closed_form():
     # y_t = d * y_{t-1} + e for state 1, 0 * y_{t-1} + e for state 0, lags fixed at 1:
     # predicted means 0 and d, so the error rate is Phi(-d / (2 sigma)).
     d, sigma, n = 1.0, 1.0, 100_000
-    coefs = np.array([[[[0.0]]], [[[d]]]])
-    covs = np.full((2, 1, 1), sigma**2)
+    params = ARParams(np.array([[[0.0]], [[d]]]), np.full((2, 1, 1), sigma**2))
     lags = [np.ones((3, 1, 1)), np.ones((5, 1, 1))]
-    res = observation_matrix_ar(jax.random.PRNGKey(7), lags, coefs, covs, n)
+    res = observation_matrix_ar(jax.random.PRNGKey(7), lags, params, n)
     err = stats.norm.cdf(-d / (2 * sigma))
     assert np.max(np.abs(np.asarray(res.probs) - [[1 - err, err], [err, 1 - err]])) < (
         4.5 * math.sqrt(err * (1 - err) / n)
@@ -203,11 +212,10 @@ def test_ar_matrix_closed_form():
 
 def test_ar_matrix_mixes_over_lag_pool():
     # Lags at 0 (state means coincide: decode by variance) or 1 (means 0 and 1), half each.
-    coefs = np.array([[[[0.0]]], [[[1.0]]]])
-    covs = np.ones((2, 1, 1))
+    params = ARParams(np.array([[[0.0]], [[1.0]]]), np.ones((2, 1, 1)))
     pool = np.array([[[0.0]], [[1.0]]])
     n = 100_000
-    res = observation_matrix_ar(jax.random.PRNGKey(8), [pool, pool], coefs, covs, n)
+    res = observation_matrix_ar(jax.random.PRNGKey(8), [pool, pool], params, n)
     # at lag 0 both likelihoods are equal: ties go to state 0
     want = 0.5 * np.array([[1.0, 0.0], [1.0, 0.0]]) + 0.5 * np.array(
         [[stats.norm.cdf(0.5), stats.norm.cdf(-0.5)], [stats.norm.cdf(-0.5), stats.norm.cdf(0.5)]]
@@ -259,15 +267,17 @@ def test_bad_frames_and_lags():
     means, covs = _two_gaussians()
     with pytest.raises(ValueError, match="y must have shape"):
         ml_decode(np.zeros((4, 3)), means, covs)
-    coefs = np.zeros((2, 1, 1, 1))
+    params = ARParams(np.zeros((2, 1, 1)), covs)
     with pytest.raises(ValueError, match="lags must have shape"):
-        ml_decode_ar(np.zeros((4, 1)), np.zeros((4, 2, 1)), coefs, covs)
+        ml_decode_ar(np.zeros((4, 1)), np.zeros((4, 2, 1)), params)
+    with pytest.raises(ValueError, match="P = 1 columns"):
+        ml_decode_ar(np.zeros((4, 1)), np.zeros((4, 1, 1)), params, bias=True)
     with pytest.raises(ValueError, match=r"lags\[1\] \(state 1\)"):
         observation_matrix_ar(jax.random.PRNGKey(0), [np.ones((2, 1, 1)), np.ones((0, 1, 1))],
-                              coefs, covs, 10)
+                              params, 10)
     with pytest.raises(ValueError, match="non-finite"):
         observation_matrix_ar(jax.random.PRNGKey(0), [np.ones((2, 1, 1)),
-                                                      np.full((2, 1, 1), np.nan)], coefs, covs, 10)
+                                                      np.full((2, 1, 1), np.nan)], params, 10)
 
 
 def test_observation_experiment_tiny(tmp_path):
