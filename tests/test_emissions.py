@@ -550,3 +550,56 @@ def test_log_marginal_is_the_candidates_identity(x64, family):
         log_prior, log_post = em.mniw_log_prob(theta, prior), em.mniw_log_prob(theta, post)
     want = jnp.sum(log_lik) + log_prior - log_post
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10)
+
+
+# --------------------------------------------------------------------------------------------
+# family objects
+
+
+@pytest.mark.parametrize("emission", ["gaussian", "ar"])
+def test_family_fast_paths_match_the_validated_functions(x64, emission):
+    """GaussianFamily / VARFamily run the same cores as the public functions, bit for bit."""
+    from models.bphmm import BPHMMConfig
+
+    rng = np.random.default_rng(11)
+    n, t, d, k, order = 2, 12, 2, 3, 2
+    y = rng.normal(size=(n, t, d))
+    mask = rng.random((n, t)) > 0.2
+    y[~mask] = np.nan
+    y0 = jnp.where(mask[..., None], y, 0.0)  # the fast paths expect NaN-free y
+    z = rng.integers(0, k, (n, t))
+    fam = BPHMMConfig(emission=emission, ar_order=order, ar_bias=True).emission_family()
+    if emission == "gaussian":
+        assert fam == em.GaussianFamily()
+        prior = em.broadcast_prior(rand_niw(rng, d), k)
+        stats = em.gaussian_stats(y, mask, z, k)
+        post, sample = em.niw_posterior(prior, stats), em.sample_niw
+        log_prob, log_marginal = em.niw_log_prob, em.niw_log_marginal
+        usable = mask
+    else:
+        assert fam == em.VARFamily(order, True)
+        np.testing.assert_array_equal(fam.design(y0), em.lagged_design(y, order, bias=True,
+                                                                       mask=mask))
+        prior = em.broadcast_prior(rand_mniw(rng, d, fam.num_columns(d)), k)
+        stats = em.ar_stats(y, mask, z, k, order=order, bias=True)
+        post, sample = em.mniw_posterior(prior, stats), em.sample_mniw
+        log_prob, log_marginal = em.mniw_log_prob, em.mniw_log_marginal
+        usable = em.ar_mask(mask, order)
+    assert fam.params_cls is (em.GaussianParams if emission == "gaussian" else em.ARParams)
+    np.testing.assert_array_equal(fam.usable(jnp.asarray(mask)), usable)
+    for got, want in zip(fam.stats(y0, jnp.asarray(mask), jnp.asarray(z), k), stats):
+        np.testing.assert_array_equal(got, want)
+    for got, want in zip(fam.posterior(prior, stats), post):
+        np.testing.assert_array_equal(got, want)
+    key = jax.random.PRNGKey(0)
+    params = fam.sample(key, post)
+    for got, want in zip(params, sample(key, post)):
+        np.testing.assert_array_equal(got, want)
+    public_ll = (em.gaussian_log_likelihood(params, y, mask) if emission == "gaussian" else
+                 em.ar_log_likelihood(params, y, mask, order=order, bias=True))
+    np.testing.assert_array_equal(fam.log_likelihood(params, y0, jnp.asarray(mask)), public_ll)
+    np.testing.assert_array_equal(fam.log_prob(params, prior), log_prob(params, prior))
+    np.testing.assert_array_equal(fam.log_marginal(prior, post), log_marginal(prior, stats))
+    point = fam.point(post)
+    np.testing.assert_array_equal(point[0], post.loc)
+    np.testing.assert_allclose(point[1], post.scale / (post.dof + d + 1)[:, None, None])
