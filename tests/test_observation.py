@@ -9,9 +9,9 @@ import pytest
 from scipy import stats
 
 from inference.observation import (
+    MISSING,
     binomial_interval,
     gaussian_log_likelihoods,
-    MISSING,
     ml_decode,
     ml_decode_ar,
     observation_matrix,
