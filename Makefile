@@ -24,6 +24,7 @@ install: $(STAMP)
 # the suite uses both cores of the CI machine; TEST_WORKERS=0 runs it in this process.
 TEST_WORKERS ?= 2
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 # Long statistical checks (full Geweke / SBC runs, coverage studies at full size).

@@ -31,7 +31,6 @@ from numpyro.infer.util import log_density
 from inference import fitted
 from inference import sweep as sw
 from inference.segmentation import normalised_hamming, relabel_first_appearance
-from models import emissions as em
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
 from models.validation import check_int
 
@@ -513,7 +512,7 @@ class BPHMMResult:
         names = emission_sites(self.config)
         flat = [self.samples[n].reshape((-1,) + self.samples[n].shape[2:])[d][order]
                 for n in names]
-        cls = em.GaussianParams if self.config.emission == "gaussian" else em.ARParams
+        cls = self.config.emission_family().params_cls
         return cls(*flat)
 
 

@@ -314,7 +314,10 @@ def extent_mask(mask) -> jax.Array:
 
 
 class InverseWishart(dist.Distribution):
-    """``IW(dof, scale)`` on ``[..., D, D]``: density ∝ |S|^{-(dof+D+1)/2} exp(-tr(scale S^-1)/2)."""
+    """``IW(dof, scale)`` on ``[..., D, D]``.
+
+    Density ∝ |S|^{-(dof+D+1)/2} exp(-tr(scale S^-1)/2).
+    """
 
     arg_constraints = {"dof": constraints.positive, "scale": constraints.positive_definite}
     support = constraints.positive_definite
@@ -327,12 +330,14 @@ class InverseWishart(dist.Distribution):
                          validate_args=validate_args)
 
     def sample(self, key, sample_shape=()):
+        """One draw (numpyro's Distribution API; only ``sample_shape=()``)."""
         shape = tuple(sample_shape) + self.batch_shape
         dof = jnp.broadcast_to(self.dof, shape)
         scale = jnp.broadcast_to(self.scale, shape + self.event_shape)
         return em.inv_wishart_draw(key, dof, scale)[0]
 
     def log_prob(self, value):
+        """Log density of ``value`` (numpyro's Distribution API)."""
         return em.inv_wishart_log_prob(value, self.dof, self.scale)
 
 
@@ -367,6 +372,7 @@ class FeatureMarkovChain(dist.Distribution):
         return log_init, log_trans
 
     def sample(self, key, sample_shape=()):
+        """One draw (numpyro's Distribution API; only ``sample_shape=()``)."""
         if sample_shape != ():
             raise NotImplementedError("FeatureMarkovChain.sample supports sample_shape=() only")
         log_init, log_trans = self._log_probs()
@@ -388,6 +394,7 @@ class FeatureMarkovChain(dist.Distribution):
         return jnp.concatenate([z0[:, None], zs.T], axis=1).astype(jnp.int32)
 
     def log_prob(self, value):
+        """Log density of ``value`` (numpyro's Distribution API)."""
         log_init, log_trans = self._log_probs()
         z = jnp.asarray(value).astype(jnp.int32)
         first = jnp.take_along_axis(log_init, z[:, :1], axis=1)[:, 0]
@@ -427,6 +434,7 @@ class GaussianEmissions(dist.Distribution):
                          validate_args=validate_args)
 
     def sample(self, key, sample_shape=()):
+        """One draw (numpyro's Distribution API; only ``sample_shape=()``)."""
         if sample_shape != ():
             raise NotImplementedError("GaussianEmissions.sample supports sample_shape=() only")
         chol = _gather_chol(self.state_cov, self.states)
@@ -435,6 +443,7 @@ class GaussianEmissions(dist.Distribution):
         return self.state_mean[self.states] + jnp.einsum("ntij,ntj->nti", chol, eps)
 
     def log_prob(self, value):
+        """Log density of ``value`` (numpyro's Distribution API)."""
         y = jnp.where(self.mask[..., None], value, 0.0)  # NaN at masked frames never leaks
         resid = y - self.state_mean[self.states]
         return _masked_mvn(resid, _gather_chol(self.state_cov, self.states), self.mask)
@@ -459,6 +468,7 @@ class AREmissions(dist.Distribution):
                          validate_args=validate_args)
 
     def sample(self, key, sample_shape=()):
+        """One draw (numpyro's Distribution API; only ``sample_shape=()``)."""
         if sample_shape != ():
             raise NotImplementedError("AREmissions.sample supports sample_shape=() only")
         num_seq, num_frames = self.states.shape
@@ -486,6 +496,7 @@ class AREmissions(dist.Distribution):
         return jnp.swapaxes(ys, 0, 1)
 
     def log_prob(self, value):
+        """Log density of ``value`` (numpyro's Distribution API)."""
         y = jnp.where(self.mask[..., None], value, 0.0)
         family = em.VARFamily(self.order, self.bias)
         x, usable = family.design(y), family.usable(self.mask)

@@ -45,9 +45,8 @@ def test_feature_markov_chain_is_normalised_and_samples_match(x64):
     chain = FeatureMarkovChain(features, eta, extent_mask(mask))
     paths = jnp.asarray(list(itertools.product(range(3), repeat=4)))
     for i in range(2):
-        lp = jax.vmap(lambda p: FeatureMarkovChain(features[i:i + 1], eta[i:i + 1],
-                                                   extent_mask(mask)[i:i + 1]).log_prob(
-            p[None])[0])(paths)
+        one = FeatureMarkovChain(features[i:i + 1], eta[i:i + 1], extent_mask(mask)[i:i + 1])
+        lp = jax.vmap(lambda p, one=one: one.log_prob(p[None])[0])(paths)
         # Summed over the scored frames (the extent) the density is normalised; frames after
         # the extent are not scored, so each free frame adds a factor 3.
         free = 4 - int(extent_mask(mask)[i].sum())

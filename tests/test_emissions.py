@@ -74,7 +74,8 @@ def assert_within_se(draws, expected, what):
     mean = draws.mean(axis=0)
     se = draws.std(axis=0, ddof=1) / math.sqrt(draws.shape[0])
     z = np.abs(mean - expected) / np.maximum(se, 1e-300)
-    assert np.all(z <= NUM_SE), f"{what}: max |z| = {z.max():.2f} (mean {mean}, expected {expected})"
+    assert np.all(z <= NUM_SE), (f"{what}: max |z| = {z.max():.2f} (mean {mean}, "
+                                 f"expected {expected})")
 
 
 def murphy_niw_posterior(loc, kappa, dof, scale, ys):

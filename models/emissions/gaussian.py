@@ -56,7 +56,7 @@ __all__ = [
 
 
 class NIW(NamedTuple):
-    """Normal-inverse-Wishart: ``Sigma ~ IW(dof, scale)``, ``mu | Sigma ~ N(loc, Sigma / kappa)``."""
+    """Normal-inverse-Wishart: ``Sigma ~ IW(dof, scale)``, ``mu | Sigma ~ N(loc, Sigma/kappa)``."""
 
     loc: Array  # [..., D]
     kappa: Array  # [...]
@@ -231,21 +231,27 @@ class GaussianFamily:
 
     def log_likelihood(self, params: GaussianParams, y: Array, mask: Array, *,
                        batch_size: int | None = None) -> Array:
+        """`[N, T, K]` frame log-likelihoods under every state (0 at unusable frames)."""
         return _log_likelihood(params, y, mask, batch_size=batch_size)
 
     def stats(self, y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
+        """Sufficient statistics of each state's usable frames (z outside 0..K-1: none)."""
         return _stats(y, mask, z, num_states)
 
     def posterior(self, prior: NIW, stats: GaussianStats) -> NIW:
+        """Conjugate posterior of each state given its statistics."""
         return _posterior(prior, stats)
 
     def sample(self, key: Array, posterior: NIW) -> GaussianParams:
+        """One draw of every state's parameters from `posterior`."""
         return _sample(key, posterior)
 
     def log_prob(self, params: GaussianParams, prior: NIW) -> Array:
+        """Log density of `params` under `prior`, per state."""
         return _log_prob(params, prior)
 
     def log_marginal(self, prior: NIW, posterior: NIW) -> Array:
+        """Log marginal likelihood of the frames behind `posterior` (parameters integrated out)."""
         return _log_marginal(prior, posterior)
 
     def point(self, posterior: NIW) -> GaussianParams:

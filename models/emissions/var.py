@@ -323,21 +323,27 @@ class VARFamily:
 
     def log_likelihood(self, params: ARParams, y: Array, mask: Array, *,
                        batch_size: int | None = None) -> Array:
+        """`[N, T, K]` frame log-likelihoods under every state (0 at unusable frames)."""
         return _log_likelihood(params, y, mask, self.order, self.bias, batch_size=batch_size)
 
     def stats(self, y: Array, mask: Array, z: Array, num_states: int) -> ARStats:
+        """Sufficient statistics of each state's usable frames (z outside 0..K-1: none)."""
         return _stats(y, mask, z, num_states, self.order, self.bias)
 
     def posterior(self, prior: MNIW, stats: ARStats) -> MNIW:
+        """Conjugate posterior of each state given its statistics."""
         return _posterior(prior, stats)
 
     def sample(self, key: Array, posterior: MNIW) -> ARParams:
+        """One draw of every state's parameters from `posterior`."""
         return _sample(key, posterior)
 
     def log_prob(self, params: ARParams, prior: MNIW) -> Array:
+        """Log density of `params` under `prior`, per state."""
         return _log_prob(params, prior)
 
     def log_marginal(self, prior: MNIW, posterior: MNIW) -> Array:
+        """Log marginal likelihood of the frames behind `posterior` (parameters integrated out)."""
         return _log_marginal(prior, posterior)
 
     def point(self, posterior: MNIW) -> ARParams:
@@ -350,7 +356,7 @@ class VARFamily:
 
 
 def lagged_design(y, order: int, *, bias: bool = False, mask=None) -> Array:
-    """VAR design ``x[N, T, P]``, ``x_t = [y_{t-1}, ..., y_{t-order}, (1)]``, ``P = D*order + bias``.
+    """VAR design ``x[N, T, P]``: ``x_t = [y_{t-1}, ..., y_{t-order}, (1)]``, P = D order + bias.
 
     Rows with ``t < order`` are all zero (bias included). With ``mask`` given, masked frames
     of ``y`` are zeroed first so NaN there cannot leak into the design.
@@ -440,7 +446,8 @@ def mniw_log_prob(params: ARParams, mniw: MNIW) -> Array:
 def mniw_log_marginal(prior: MNIW, stats: ARStats) -> Array:
     """Log marginal likelihood of each state's usable frames under the MNIW prior -> ``[K]``.
 
-    As :func:`models.emissions.gaussian.niw_log_marginal` with ``D/2 (log|K| - log|K_n|)`` for the kappa term.
+    As :func:`models.emissions.gaussian.niw_log_marginal`, with ``D/2 (log|K| - log|K_n|)``
+    for the kappa term.
     """
     prior = validate_mniw(prior, "prior")
     return _log_marginal(prior, mniw_posterior(prior, stats))
