@@ -516,6 +516,46 @@ class BPHMMResult:
         return cls(*flat)
 
 
+CHAIN_METHODS = ("sequential", "parallel", "vectorized", "sharded")
+
+
+def _sharded_chains(devices):
+    """numpyro chain transform: chains split over a 1-D device mesh ("chains" axis).
+
+    Each device runs its share of the chains one after another (`lax.map`), so a chain's
+    sweep is the un-batched program of a sequential chain (a vmapped sweep would run every
+    branch of the moves' conditionals). `jax.jit` around `shard_map` places numpyro's
+    unsharded inputs (keys, start states) on the mesh.
+    """
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("chains",))
+    spec = jax.sharding.PartitionSpec("chains")
+
+    def transform(run_chain):
+        per_device = jax.shard_map(lambda args: jax.lax.map(run_chain, args), mesh=mesh,
+                                   in_specs=spec, out_specs=spec, check_vma=False)
+        return jax.jit(per_device)
+
+    return transform
+
+
+def _shard_sequences(y, mask, devices):
+    """y and mask split over a 1-D device mesh along the sequence axis ("sequences")."""
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("sequences",))
+    spec = jax.sharding.PartitionSpec("sequences")
+    sharding = jax.sharding.NamedSharding(mesh, spec)
+    return jax.device_put(y, sharding), jax.device_put(mask, sharding)
+
+
+def _check_devices(devices, what: str, count: int, count_name: str):
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices must name at least one device")
+    if count % len(devices):
+        raise ValueError(f"{what} needs {count_name} divisible by the number of devices "
+                         f"({len(devices)}), got {count_name}={count}")
+    return devices
+
+
 def _collect(mcmc):
     samples = _to_numpy(mcmc.get_samples(group_by_chain=True))
     extra = _to_numpy(mcmc.get_extra_fields(group_by_chain=True))
@@ -529,7 +569,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
               num_chains: int = 1, *, chain_method: str = "sequential",
               progress_bar: bool = True, thinning: int = 1, checkpoint=None,
               checkpoint_every: int | None = None, stop_after: int | None = None,
-              init_params: dict | None = None) -> BPHMMResult | None:
+              init_params: dict | None = None, devices=None,
+              shard_sequences: bool = False) -> BPHMMResult | None:
     """Fit the BP-(AR-)HMM by Gibbs sampling under ``numpyro.infer.MCMC``.
 
     Args:
@@ -546,6 +587,11 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         but under vmap every branch of the moves' conditionals runs, so a vectorized sweep
         is slower: measured 58 s against 71 s for 2 chains x 120 sweeps at 3 x 4000 frames
         (compile-bound), and over 7x slower per chain at 4 chains x 4 x 14000 frames.
+        "sharded": chains split over the devices with `jax.shard_map` (one or more chains
+        per device, each running the un-batched sweep; num_chains a multiple of the number
+        of devices). The same chains as "sequential" for the same key (states identical,
+        floats up to rounding; tested on 4 forced host devices). numpyro shows no progress
+        bar for it.
       progress_bar: numpyro's progress bar.
       thinning: keep every ``thinning``-th draw (memory: the states cost N*T bytes a draw).
       checkpoint: path; the last state (and the draws so far) is saved there atomically
@@ -554,6 +600,12 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
       stop_after: with ``checkpoint``, stop once this many sweeps are done (in total) and
         return None, leaving the checkpoint to resume from.
       init_params: optional dict of initial site values (default: data-driven start).
+      devices: the devices of "sharded" chains and of ``shard_sequences`` (default
+        `jax.devices()`: every device of every process after `jax.distributed.initialize`).
+      shard_sequences: split the data over ``devices`` along the sequence axis
+        (`NamedSharding`, N a multiple of the number of devices); XLA partitions the sweep,
+        whose per-sequence work (message passing, feature flips) is independent, and
+        reduces the emission statistics across devices. Same chains as unsharded data.
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
     y, mask = sw.validate_data(y, mask, config)
@@ -561,14 +613,21 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     num_samples = check_int("num_samples", num_samples, 1)
     num_chains = check_int("num_chains", num_chains, 1)
     thinning = check_int("thinning", thinning, 1)
-    if chain_method not in ("sequential", "parallel", "vectorized"):
-        raise ValueError(f"chain_method must be 'sequential', 'parallel' or 'vectorized', "
-                         f"got {chain_method!r}")
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
+    method, bar = chain_method, progress_bar
+    if chain_method == "sharded":
+        method = _sharded_chains(_check_devices(devices, 'chain_method="sharded"', num_chains,
+                                                "num_chains"))
+        bar = progress_bar and num_chains == 1  # numpyro has no bar for a chain transform
+    if shard_sequences:
+        y, mask = _shard_sequences(y, mask, _check_devices(devices, "shard_sequences",
+                                                           y.shape[0], "N (sequences)"))
     kernel = BPHMMGibbs(config)
 
     def make_mcmc(warmup, samples, thin):
         return MCMC(kernel, num_warmup=warmup, num_samples=samples, num_chains=num_chains,
-                    chain_method=chain_method, progress_bar=progress_bar, thinning=thin,
+                    chain_method=method, progress_bar=bar, thinning=thin,
                     jit_model_args=True)
 
     if checkpoint is None:

@@ -35,6 +35,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int, PRNGKeyArray
 from scipy import stats
 
 from models.emissions import ARParams, VARFamily
@@ -354,7 +355,8 @@ def _check_mc_options(num_samples, chunk_size, confidence, method, simultaneous,
 # -------------------------------------------------------------------------------- public
 
 
-def ml_decode(y, means, covs):
+def ml_decode(y: Float[ArrayLike, "... D"], means: Float[ArrayLike, "K D"],
+              covs: Float[ArrayLike, "K D D"]) -> Int[Array, "..."]:
     """ML decision rule `argmax_j log N(y; mu_j, Sigma_j)`: `y[..., D]` -> int32 `[...]`.
 
     `means[K, D]`, `covs[K, D, D]` (SPD). Ties go to the lowest index. A frame with a NaN or
@@ -368,9 +370,9 @@ def ml_decode(y, means, covs):
 
 
 def observation_matrix(
-    key,
-    means,
-    covs,
+    key: PRNGKeyArray,
+    means: Float[ArrayLike, "K D"],
+    covs: Float[ArrayLike, "K D D"],
     num_samples: int = 10**6,
     *,
     chunk_size: int | None = None,
@@ -427,7 +429,8 @@ def _check_ar_params(params, bias):
     return coef, covs, order
 
 
-def ml_decode_ar(y, lags, params: ARParams, *, bias: bool = False):
+def ml_decode_ar(y: Float[ArrayLike, "... D"], lags: Float[ArrayLike, "... r D"],
+                 params: ARParams, *, bias: bool = False) -> Int[Array, "..."]:
     """ML rule for VAR(r) emissions, decoding a frame given its observed lags.
 
     `o = argmax_k N(y; coef_k x, Sigma_k)`, `x = [y_{t-1}, ..., y_{t-r}, (1)]`.
@@ -452,7 +455,7 @@ def ml_decode_ar(y, lags, params: ARParams, *, bias: bool = False):
 
 
 def observation_matrix_ar(
-    key,
+    key: PRNGKeyArray,
     lags: Sequence,
     params: ARParams,
     num_samples: int = 10**6,

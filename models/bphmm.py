@@ -1,4 +1,4 @@
-"""BP-HMM and BP-AR-HMM: a declarative NumPyro model (DESIGN.md, stage 1).
+"""BP-HMM and BP-AR-HMM: a declarative NumPyro model (Fox et al. 2009, 2014).
 
 Finite truncated beta process with ``L = config.num_features`` candidate features shared by
 ``N`` sequences:
@@ -29,8 +29,9 @@ Conventions:
   the sampler never visits such a configuration (it has zero posterior probability for any
   data). Prior-predictive draws can contain such sequences; their states are then drawn
   uniformly over all ``L`` features (a convention only, documented so tests can exclude them).
-* ``ibp_concentration`` (the beta process ``c``) must be 1, the one-parameter form of
-  DESIGN.md; the sampler's conjugate updates assume it.
+* ``ibp_concentration`` (the beta process ``c``) must be 1, the one-parameter form
+  (omega_k ~ Beta(ibp_mass / L, 1), Fox et al. 2014); the sampler's conjugate updates
+  assume it.
 """
 
 from __future__ import annotations
@@ -186,7 +187,7 @@ class BPHMMConfig:
                 fail(name, "must be a finite number > 0")
         if self.ibp_concentration != 1.0:
             fail("ibp_concentration", "must be 1.0: the sampler implements the one-parameter "
-                 "beta process (c = 1) of DESIGN.md")
+                 "beta process (c = 1), as Fox et al. 2014 do")
         for name in ("ibp_mass_prior", "transition_concentration_prior", "stickiness_prior"):
             value = getattr(self, name)
             if (not isinstance(value, tuple) or len(value) != 2

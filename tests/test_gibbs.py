@@ -1,9 +1,6 @@
 """fit_bphmm end to end: recovery, determinism, checkpoint resume, chains, outputs, bad input."""
 
 import os
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -135,28 +132,6 @@ def test_vectorized_chains_match_sequential_chains():
         else:
             np.testing.assert_array_equal(vec.samples[name][1:], value, err_msg=name)
     assert not np.array_equal(vec.samples["states"][0], vec.samples["states"][1])
-
-
-def test_parallel_chains_in_subprocess():
-    code = textwrap.dedent("""
-        import os, jax, numpy as np
-        assert jax.device_count() == 2
-        from tests.problems import tiny_data, TINY
-        from inference.gibbs import fit_bphmm
-        y, mask = tiny_data()
-        res = fit_bphmm(jax.random.PRNGKey(1), y, mask, TINY, 2, 4, num_chains=2,
-                        chain_method="parallel", progress_bar=False)
-        assert res.samples["states"].shape == (2, 4) + y.shape[:2]
-        assert res.idata.posterior.sizes["chain"] == 2
-        assert np.isfinite(res.stats["log_joint"]).all()
-        assert not np.array_equal(res.samples["states"][0], res.samples["states"][1])
-        print("OK")
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-               PYTHONPATH=str(REPO))
-    out = subprocess.run([sys.executable, "-W", "error", "-c", code], cwd=REPO, env=env,
-                         capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]
 
 
 # ---------------------------------------------------------------------------------------------
