@@ -42,18 +42,25 @@ def fast_informed_bound(pomdp: POMDP, horizon: int, *, discount: float = 1.0,
     return float(jnp.einsum("s,so,sa->oa", b0, E1, Q).max(axis=1).sum())
 
 
-def _sawtooth(query, points, values, corners):
+def _sawtooth(query, points, values, corners, xp=jnp):
     """Sawtooth interpolation (homogeneous of degree 1, so `query` may be unnormalised).
 
     query [n, S], points [m, S] (normalised beliefs), values [m] (upper bounds at the points),
-    corners [S] (upper bounds at the simplex corners).
+    corners [S] (upper bounds at the simplex corners); `xp` is jax.numpy or numpy.
     """
-    base = query @ corners
-    gain = jnp.minimum(values - points @ corners, 0.0)  # <= 0 when the point improves
-    safe_points = jnp.where(points > 0, points, 1.0)
-    ratio = jnp.where(points[None] > 0, query[:, None, :] / safe_points[None], jnp.inf)
+    # einsum, not @: numpy's threaded BLAS stalls on small products beside XLA's threads
+    base = xp.einsum("ns,s->n", query, corners)
+    gain = xp.minimum(values - xp.einsum("ms,s->m", points, corners), 0.0)  # <= 0: improves
+    safe_points = xp.where(points > 0, points, 1.0)
+    ratio = xp.where(points[None] > 0, query[:, None, :] / safe_points[None], xp.inf)
     phi = ratio.min(axis=-1)  # [n, m], largest c with c * b_i <= query
-    return base + jnp.minimum(0.0, (phi * gain[None]).min(axis=1))
+    return base + xp.minimum(0.0, (phi * gain[None]).min(axis=1))
+
+
+def _corner_values(points, values, corners, xp=jnp):
+    """Upper bounds at the simplex corners: `corners`, lowered where a point is a corner."""
+    hit = points >= 1.0 - 1e-9  # [m, S]
+    return xp.minimum(corners, xp.where(hit, values[:, None], xp.inf).min(axis=0))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -38,7 +38,9 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
                    discount: float = 1.0, convention: str = "observe_first",
                    prune_method: str = "lp", max_policies: int = 2**20,
                    max_tree_nodes: int = 2**16, key=DEFAULT_SEED, num_beliefs: int = 256,
-                   sawtooth: bool = True, rounds: int = 2) -> Plan:
+                   sawtooth: bool = True, rounds: int = 2, search: bool = True,
+                   gap_tol: float = 0.01, max_beliefs: int = 2048,
+                   search_rounds: int = 30) -> Plan:
     """Optimal (or, for "point_based", a good) horizon-H policy at b0.
 
     Args:
@@ -81,7 +83,9 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
                     {"num_alpha": [int(v.shape[0]) for v, _, _ in sets]})
     policy, value, upper, info = point_based(_as_key(key), pomdp, horizon, discount, convention,
                                              num_beliefs=num_beliefs, sawtooth=sawtooth,
-                                             rounds=rounds)
+                                             rounds=rounds, search=search, gap_tol=gap_tol,
+                                             max_beliefs=max_beliefs,
+                                             search_rounds=search_rounds)
     tree = policy.to_tree() if small else None
     return Plan(value, upper, tree, policy, method, convention, horizon, discount, info)
 
