@@ -91,6 +91,59 @@ def random_pomdp(key, num_states: int, num_actions: int, num_obs: int) -> POMDP:
     return POMDP(T=T, E=E, R=R, b0=b0)
 
 
+GRID_MOVES = {"N": (-1, 0), "E": (0, 1), "S": (1, 0), "W": (0, -1)}
+
+
+def grid_pomdp(rows: int = 6, cols: int = 10, *, goal=(1, 6),
+               penalties=((1, 3), (3, 4), (4, 6), (2, 8)), slip: float = 0.1,
+               sensor_noise: float = 0.1) -> POMDP:
+    """Grid navigation with a noisy wall sensor, in the style of the POMDP literature's maze
+    and hallway problems (Littman, Cassandra & Kaelbling, ICML 1995).
+
+    States: the `rows x cols` cells, row-major (`s = r cols + c`). Actions N, E, S, W: the
+    move succeeds with probability 1 - slip, else goes to either perpendicular side (slip / 2
+    each); a move into the outer wall stays put; the goal is absorbing. Observations: 4 bits
+    (wall to the N, E, S, W), each read wrongly with probability `sensor_noise` (16
+    observations), plus one exact "goal" observation at the goal. Rewards (per step, on the
+    current state): +1 at the goal, -1 on a penalty cell, 0 elsewhere. b0: uniform on the
+    left column. Float64 numpy arrays.
+    """
+    S, dirs = rows * cols, list(GRID_MOVES.values())
+    g = goal[0] * cols + goal[1]
+
+    def cell(r, c):
+        return min(max(r, 0), rows - 1) * cols + min(max(c, 0), cols - 1)
+
+    T = np.zeros((4, S, S))
+    for a, (dr, dc) in enumerate(dirs):
+        side = [(dc, dr), (-dc, -dr)]  # the two perpendicular directions
+        for r in range(rows):
+            for c in range(cols):
+                s = r * cols + c
+                T[a, s, cell(r + dr, c + dc)] += 1.0 - slip
+                for sr, sc in side:
+                    T[a, s, cell(r + sr, c + sc)] += slip / 2
+    T[:, g] = np.eye(S)[g]
+    E = np.zeros((S, 17))
+    for r in range(rows):
+        for c in range(cols):
+            walls = [r == 0, c == cols - 1, r == rows - 1, c == 0]  # N, E, S, W
+            for o in range(16):
+                bits = [(o >> (3 - i)) & 1 for i in range(4)]
+                E[r * cols + c, o] = np.prod([1.0 - sensor_noise if b == w else sensor_noise
+                                              for b, w in zip(bits, walls)])
+    E[g] = np.eye(17)[16]
+    R = np.zeros((S, 4))
+    R[g] = 1.0
+    for r, c in penalties:
+        R[r * cols + c] = -1.0
+    b0 = np.zeros(S)
+    b0[np.arange(rows) * cols] = 1.0 / rows
+    obs = tuple(f"walls{o:04b}" for o in range(16)) + ("goal",)
+    return POMDP(T=T, E=E, R=R, b0=b0, action_names=tuple(GRID_MOVES), obs_names=obs,
+                 state_names=tuple(f"r{r}c{c}" for r in range(rows) for c in range(cols)))
+
+
 @partial(jax.jit, static_argnames=("iters",))
 def project_box_simplex(Y, lo, hi, iters: int = 100):
     """Euclidean projection of each row of Y onto {lo <= x <= hi, sum x = 1} (bisection on the

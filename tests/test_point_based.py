@@ -1,0 +1,100 @@
+"""The point-based solver's belief set and bounds (inference/planning/point_based.py)."""
+
+import itertools
+
+import jax
+import numpy as np
+import pytest
+
+from inference.planning import evaluate_graph, optimal_policy, optimal_value, random_perturbation
+from inference.planning.point_based import DEDUP_TOL, reachable_states
+from models import driving
+from models.pomdp import POMDP, product_observation
+from tests.problems import random_pomdp, tiger
+
+
+def _sparse_pomdp(rng, S=6, A=2, O=2):
+    """A random POMDP whose transitions and b0 have zeros, so some states are unreachable."""
+    T = rng.dirichlet(np.ones(S), (A, S)) * (rng.random((A, S, S)) < 0.3)
+    T[:, np.arange(S), np.arange(S)] += 0.1  # every row keeps some mass
+    T /= T.sum(axis=-1, keepdims=True)
+    b0 = np.zeros(S)
+    b0[:2] = [0.3, 0.7]
+    return POMDP(T=T, E=rng.dirichlet(np.ones(O), S), R=rng.normal(size=(S, A)), b0=b0)
+
+
+def _reachable_by_sequences(m, H):
+    """States with positive probability at some stage 1..H under some action sequence."""
+    found = set(np.flatnonzero(m.b0 > 0))
+    for t in range(1, H):
+        for seq in itertools.product(range(m.num_actions), repeat=t):
+            b = m.b0
+            for a in seq:
+                b = b @ m.T[a]
+            found |= set(np.flatnonzero(b > 0))
+    return sorted(found)
+
+
+def _driver(C):
+    cfg = driving.DEFAULT_CONFIG
+    dm = driving.decision_model(cfg)
+    return POMDP(T=dm.T, E=product_observation(C, cfg.num_lanes, 2), R=dm.R, b0=dm.b0)
+
+
+NOISY_C = np.full((6, 6), 0.04) + 0.76 * np.eye(6)  # 0.8 on the diagonal, rows sum to 1
+
+
+@pytest.mark.parametrize("H", [2, 3, 4])
+def test_belief_set_holds_reachable_corners_without_duplicates(H, x64):
+    m = _sparse_pomdp(np.random.default_rng(H))
+    want = _reachable_by_sequences(m, H)
+    assert reachable_states(m, H).tolist() == want
+    for search in (False, True):
+        plan = optimal_policy(m, H, "point_based", num_beliefs=16, search=search)
+        B = plan.info["beliefs"]
+        for s in want:  # the corners of b0's support are among them
+            assert np.abs(B - np.eye(m.num_states)[s]).sum(axis=1).min() < DEDUP_TOL, s
+        dist = np.abs(B[:, None] - B[None]).sum(axis=-1)
+        assert dist[np.triu_indices(B.shape[0], 1)].min() >= DEDUP_TOL
+        assert plan.info["num_beliefs"] == B.shape[0]
+
+
+@pytest.mark.parametrize("convention", ["observe_first", "act_first"])
+def test_search_bounds_bracket_the_exact_optimum(convention, x64):
+    """lower <= exact optimum (alpha-vector DP) <= upper, on Tiger and random instances."""
+    rng = np.random.default_rng(12)
+    problems = [(tiger(), 5, 1.0), (tiger(), 4, 0.95)]
+    problems += [(random_pomdp(rng, 4, 3, 2, i % 2 == 1), 4, 0.9 + 0.05 * i) for i in range(3)]
+    for m, H, discount in problems:
+        exact = optimal_value(m, H, discount, convention=convention)
+        plan = optimal_policy(m, H, "point_based", discount=discount, convention=convention,
+                              num_beliefs=16, key=jax.random.PRNGKey(3))
+        tol = 1e-9 * max(1.0, abs(exact))
+        assert plan.value <= exact + tol <= plan.upper + 2 * tol, (plan.value, exact, plan.upper)
+        assert abs(evaluate_graph(m, plan.policy, discount=discount) - plan.value) < 1e-9
+
+
+def test_search_is_deterministic_for_a_key():
+    m = _driver(NOISY_C)
+    plans = [optimal_policy(m, 3, "point_based", num_beliefs=32, key=5) for _ in range(2)]
+    assert plans[0].value == plans[1].value and plans[0].upper == plans[1].upper
+    np.testing.assert_array_equal(plans[0].info["beliefs"], plans[1].info["beliefs"])
+
+
+@pytest.mark.parametrize("noisy", [False, True])
+def test_driver_gap_and_lower_bound_beat_other_plans(noisy):
+    """True driver model (H = 5 here; H = 8 is in benchmarks/bench_planning.py): the gap
+    closes below 1% and the lower bound is at least the true value of the random-belief-set
+    plan and of a plan made on a perturbed model."""
+    H = 5
+    m = _driver(NOISY_C if noisy else np.eye(6))
+    plan = optimal_policy(m, H, "point_based", num_beliefs=128)
+    assert (plan.upper - plan.value) / abs(plan.upper) < 0.01
+    old = optimal_policy(m, H, "point_based", num_beliefs=128, search=False)
+    T_bar = np.asarray(random_perturbation(jax.random.PRNGKey(2), m.T, 0.05, "uniform"))
+    other = optimal_policy(POMDP(T=T_bar, E=m.E, R=m.R, b0=m.b0), H, "point_based",
+                           num_beliefs=128)
+    tol = 1e-6
+    assert plan.value >= evaluate_graph(m, old.policy) - tol
+    assert plan.value >= evaluate_graph(m, other.policy) - tol
+    assert evaluate_graph(m, other.policy) <= plan.upper + tol
