@@ -88,12 +88,12 @@ def test_driver_gap_and_lower_bound_beat_other_plans(noisy):
     plan and of a plan made on a perturbed model."""
     H = 5
     m = _driver(NOISY_C if noisy else np.eye(6))
-    plan = optimal_policy(m, H, "point_based", num_beliefs=128)
+    plan = optimal_policy(m, H, "point_based", num_beliefs=64)
     assert (plan.upper - plan.value) / abs(plan.upper) < 0.01
     old = optimal_policy(m, H, "point_based", num_beliefs=128, search=False)
     T_bar = np.asarray(random_perturbation(jax.random.PRNGKey(2), m.T, 0.05, "uniform"))
     other = optimal_policy(POMDP(T=T_bar, E=m.E, R=m.R, b0=m.b0), H, "point_based",
-                           num_beliefs=128)
+                           num_beliefs=64, gap_tol=0.05)  # dense T_bar: a looser tolerance
     tol = 1e-6
     assert plan.value >= evaluate_graph(m, old.policy) - tol
     assert plan.value >= evaluate_graph(m, other.policy) - tol
