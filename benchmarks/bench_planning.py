@@ -1,5 +1,8 @@
-"""Planning benchmarks: exact DP on Tiger (H = 1..10) and the point-based solver on a random
-60-state, 60-observation, 3-action POMDP (H = 5, 10, 20).
+"""Planning benchmarks: exact DP on Tiger (H = 1..10), the point-based solver on a random
+60-state, 60-observation, 3-action POMDP (H = 5, 10, 20), and the point-based solver's old
+settings (random belief set, `search=False`) against the bound-guided search on the testbed's
+true driver model (H = 8; behaviour observed through an identity and a noisy confusion matrix)
+and on the 60-state grid `grid_pomdp` (H = 10).
 
 Prints seconds, alpha-vector counts and the gap between the point-based bounds; the baseline
 measured in the same run is the fast informed bound alone (its time and its gap), so the
@@ -16,8 +19,9 @@ import time
 import jax
 import numpy as np
 
-from inference.planning import fast_informed_bound, optimal_policy
-from models.pomdp import POMDP, tiger
+from inference.planning import fast_informed_bound, grid_pomdp, optimal_policy
+from models import driving
+from models.pomdp import POMDP, product_observation, tiger
 
 
 def driver_like(seed: int = 0, S: int = 60, A: int = 3, O: int = 60) -> POMDP:
@@ -58,7 +62,34 @@ def bench_point_based(horizons, num_beliefs: int):
               f"baseline FIB {t_fib:.2f} s gap={gap_fib:.4f}  gap ratio={gap / gap_fib:.3f}")
 
 
+def driver_model(C) -> POMDP:
+    """The testbed's true decision model with behaviour observations through confusion C."""
+    cfg = driving.DEFAULT_CONFIG
+    dm = driving.decision_model(cfg)
+    return POMDP(T=dm.T, E=product_observation(C, cfg.num_lanes, 2), R=dm.R, b0=dm.b0)
+
+
+def bench_search(num_beliefs: int, grid_max_beliefs: int):
+    noisy = np.full((6, 6), 0.04) + 0.76 * np.eye(6)  # 0.8 on the diagonal
+    problems = [("driver, C = I", driver_model(np.eye(6)), 8, {}),
+                ("driver, C 0.8 diag", driver_model(noisy), 8, {}),
+                ("grid 6 x 10", grid_pomdp(), 10, {"max_beliefs": grid_max_beliefs})]
+    print(f"point-based, old settings (random belief set) vs bound-guided search "
+          f"({num_beliefs} seed beliefs, gap_tol 0.01)")
+    print(f"  {'problem':20s} {'H':>2s}  {'solver':6s} {'lower':>8s} {'upper':>8s} "
+          f"{'rel gap':>8s} {'beliefs':>7s} {'seconds':>8s}")
+    for name, m, H, kw in problems:
+        for label, opts in (("old", {"search": False}), ("search", kw)):
+            t = time.perf_counter()
+            plan = optimal_policy(m, H, "point_based", num_beliefs=num_beliefs, key=0, **opts)
+            dt = time.perf_counter() - t
+            gap = (plan.upper - plan.value) / max(abs(plan.upper), 1e-12)
+            print(f"  {name:20s} {H:2d}  {label:6s} {plan.value:8.4f} {plan.upper:8.4f} "
+                  f"{100 * gap:7.2f}% {plan.info['num_beliefs']:7d} {dt:8.2f}")
+
+
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
     bench_tiger(6 if quick else 10)
     bench_point_based((5,) if quick else (5, 10, 20), 128 if quick else 256)
+    bench_search(128, 512 if quick else 1024)
