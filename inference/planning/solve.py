@@ -1,8 +1,9 @@
 """The solver entry point: `optimal_policy` picks a method and returns a `Plan`.
 
 "enumerate" (every tree, vectorised; tiny problems), "exact" (alpha-vector DP with incremental
-pruning) and "point_based" (PBVI-style; exact value of the returned policy as a lower bound,
-fast informed bound refined by sawtooth as an upper bound).
+pruning) and "point_based" (PBVI-style backups over a belief set grown by HSVI-style search;
+exact value of the returned policy as a lower bound, fast informed bound refined by sawtooth
+as an upper bound).
 """
 
 from __future__ import annotations
@@ -38,20 +39,30 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
                    discount: float = 1.0, convention: str = "observe_first",
                    prune_method: str = "lp", max_policies: int = 2**20,
                    max_tree_nodes: int = 2**16, key=DEFAULT_SEED, num_beliefs: int = 256,
-                   sawtooth: bool = True, rounds: int = 2) -> Plan:
+                   sawtooth: bool = True, rounds: int = 2, search: bool = True,
+                   gap_tol: float = 0.01, max_beliefs: int = 2048,
+                   search_rounds: int = 30) -> Plan:
     """Optimal (or, for "point_based", a good) horizon-H policy at b0.
 
     Args:
       method: "enumerate" (every tree), "exact" (alpha-vector DP, `prune_method` "lp" /
-        "pointwise" / "none") or "point_based" (`num_beliefs` beliefs, `rounds` rounds of
-        belief-set expansion, `sawtooth` refinement of the fast informed upper bound).
+        "pointwise" / "none") or "point_based" (a belief set seeded with `num_beliefs`
+        beliefs plus every reachable corner, `sawtooth` refinement of the fast informed upper
+        bound).
+      search: point-based only. True: grow the belief set by bound-guided forward search
+        (Smith & Simmons 2005) for up to `search_rounds` rounds, until the relative gap
+        (upper - value) / |upper| is at most `gap_tol` or the set holds `max_beliefs`
+        beliefs. False: `rounds` rounds over a simulated set, each adding the beliefs the
+        previous round's policy visits (the solver's former behaviour).
       key: a jax key or an int seed for the point-based belief set (default: seed 0, i.e.
         `PRNGKey(0)`; same key, same plan). The other methods are deterministic and ignore it.
       max_tree_nodes: a tree is returned when it has at most this many nodes.
 
     Returns:
       Plan with the exact value of the returned policy (`value`) and an upper bound on the
-      optimum (`upper`, equal to `value` for the exact methods).
+      optimum (`upper`, equal to `value` for the exact methods). Point-based `info` holds the
+      belief set (`"beliefs"`, `[n, S]`, no duplicates), `"relative_gap"` and the per-round
+      `"history"` of (lower, upper, number of beliefs).
     """
     _check_convention(convention)
     if method not in METHODS:
@@ -81,7 +92,9 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
                     {"num_alpha": [int(v.shape[0]) for v, _, _ in sets]})
     policy, value, upper, info = point_based(_as_key(key), pomdp, horizon, discount, convention,
                                              num_beliefs=num_beliefs, sawtooth=sawtooth,
-                                             rounds=rounds)
+                                             rounds=rounds, search=search, gap_tol=gap_tol,
+                                             max_beliefs=max_beliefs,
+                                             search_rounds=search_rounds)
     tree = policy.to_tree() if small else None
     return Plan(value, upper, tree, policy, method, convention, horizon, discount, info)
 
