@@ -154,7 +154,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
 
     from inference import pac, planning, robust
     from inference.gibbs import fit_bphmm
-    from inference.observation import observation_matrix
+    from inference.observation import MISSING, observation_matrix
     from inference.segmentation import decode_epochs, label_states, mean_dwell, normalised_hamming
     from models import driving
     from models.bphmm import BPHMMConfig
@@ -235,12 +235,13 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
 
     log = driving.interaction_log(keys["log"], config, s["num_epochs"])
     decoded = decode_epochs(standardiser.transform(log.frames), log.mask, params)
+    decodable = decoded != MISSING  # epochs with no observed frame are not counted
     nl, ne, na = config.num_lanes, 2, len(driving.ACTIONS)
     S = K * nl * ne
     states = pac.product_index(decoded, log.lane, log.front, nl, ne)
-    counts = np.asarray(pac.count_transitions(states, log.actions, S, na))
+    counts = np.asarray(pac.count_transitions(states, log.actions, S, na, decodable))
     estimate = pac.estimate_transitions(counts)
-    decode_accuracy = float(np.mean(labels[decoded] == log.behaviour))
+    decode_accuracy = float(np.mean(labels[decoded[decodable]] == log.behaviour[decodable]))
     _stage("transitions counted", t0)
 
     truth = driving.decision_model(config)

@@ -24,8 +24,13 @@ __all__ = [
 
 def overlap(a, b, num_a: int, num_b: int) -> np.ndarray:
     """`C[i, j]` = number of frames labelled i in `a` and j in `b` (1-d int arrays)."""
+    a, b = np.asarray(a), np.asarray(b)
+    for name, x, num in (("a", a, num_a), ("b", b, num_b)):
+        if x.size and (x.min() < 0 or x.max() >= num):
+            bad = int(np.argmax((x < 0) | (x >= num)))
+            raise ValueError(f"{name}[{bad}] = {int(x[bad])} is not a label in [0, {num})")
     conf = np.zeros((num_a, num_b), np.int64)
-    np.add.at(conf, (np.asarray(a), np.asarray(b)), 1)
+    np.add.at(conf, (a, b), 1)
     return conf
 
 
@@ -127,11 +132,14 @@ def decode_epochs(y: Float[ArrayLike, "E F D"], mask: Bool[ArrayLike, "E F"],
     """State of each epoch: the one maximising the epoch's summed frame log-likelihood.
 
     Args: y `[E, F, D]` (E epochs of F frames, already in the model's units, e.g. standardised),
-    mask bool `[E, F]`, params `models.emissions.GaussianParams` of K states. Returns int32[E].
+    mask bool `[E, F]`, params `models.emissions.GaussianParams` of K states. Returns int32[E];
+    an epoch with no observed frame is `inference.observation.MISSING` (-1), never a state.
     """
     import jax.numpy as jnp
 
+    from inference.observation import MISSING
     from models.emissions import gaussian_log_likelihood
 
     ll = gaussian_log_likelihood(params, jnp.asarray(y), jnp.asarray(mask))  # [E, F, K]
-    return np.asarray(jnp.argmax(ll.sum(axis=1), axis=-1)).astype(np.int32)
+    decoded = np.asarray(jnp.argmax(ll.sum(axis=1), axis=-1)).astype(np.int32)
+    return np.where(np.asarray(mask).any(axis=1), decoded, MISSING).astype(np.int32)

@@ -49,6 +49,7 @@ from jax.scipy.linalg import solve_triangular
 from numpyro.distributions import constraints
 
 from models import emissions as em
+from models.validation import check_int
 
 __all__ = [
     "AREmissions",
@@ -160,14 +161,10 @@ class BPHMMConfig:
             raise ValueError(f"BPHMMConfig.{name} {msg}, got {getattr(self, name)!r}")
 
         for name in ("num_features", "ar_order", "birth_window", "split_merge_launch_iters"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                fail(name, "must be an integer >= 1")
+            check_int(f"BPHMMConfig.{name}", getattr(self, name), 1)
         for name in ("num_birth_proposals", "num_split_merge", "num_hyper_steps",
                      "split_merge_anchor_window"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                fail(name, "must be an integer >= 0")
+            check_int(f"BPHMMConfig.{name}", getattr(self, name), 0)
         if not isinstance(self.moves, tuple) or not set(self.moves) <= set(MOVES):
             fail("moves", f"must be a tuple of moves from {MOVES}")
         if not (isinstance(self.birth_prior_weight, (int, float))

@@ -12,6 +12,8 @@ import numpy as np
 
 def root_seed(key) -> np.random.SeedSequence:
     """A numpy SeedSequence from a JAX key (or an int seed, read as jax.random.PRNGKey(seed))."""
+    if isinstance(key, (bool, np.bool_)):
+        raise TypeError(f"key must be a jax.random key or an int seed, got {key!r}")
     if isinstance(key, (int, np.integer)):
         key = jax.random.PRNGKey(int(key))
     try:

@@ -34,8 +34,8 @@ __all__ = [
 
 
 def is_concrete(*arrays) -> bool:
-    """True unless one of `arrays` is a jax tracer (inside `jit`, `vmap`, `grad`)."""
-    return not any(isinstance(a, jax.core.Tracer) for a in arrays)
+    """True unless a leaf of `arrays` (any pytrees) is a jax tracer (inside `jit`, `vmap`...)."""
+    return not any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(arrays))
 
 
 def concrete_value(x) -> np.ndarray | None:

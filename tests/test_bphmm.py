@@ -22,7 +22,9 @@ from models.bphmm import BPHMMConfig, FeatureMarkovChain, InverseWishart, bphmm_
     ("birth_prior_weight", 1.0), ("num_split_merge", -1),
 ])
 def test_config_rejects_bad_values(field, value):
-    with pytest.raises(ValueError, match=f"BPHMMConfig.{field}"):
+    # A float where an integer is needed is a TypeError (models/validation.py's rule).
+    expected = TypeError if (field, value) == ("num_features", 2.5) else ValueError
+    with pytest.raises(expected, match=f"BPHMMConfig.{field}"):
         BPHMMConfig(**{field: value})
 
 

@@ -108,8 +108,10 @@ def test_evaluate_validates_trees():
         evaluate_policy(m, (np.zeros(2, int), np.zeros(2, int)))
     with pytest.raises(ValueError, match="outside"):
         evaluate_policy(m, (np.full(2, 3),))
-    with pytest.raises(ValueError, match="integers"):
+    with pytest.raises(TypeError, match="integers"):  # a wrong dtype is a type error
         evaluate_policy(m, (np.zeros(2),))
+    with pytest.raises(TypeError, match="tuple of integer arrays"):
+        evaluate_policy(m, np.zeros(2, int))
 
 
 def test_evaluate_gradient_matches_finite_differences(x64):

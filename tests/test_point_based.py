@@ -98,3 +98,16 @@ def test_driver_gap_and_lower_bound_beat_other_plans(noisy):
     assert plan.value >= evaluate_graph(m, old.policy) - tol
     assert plan.value >= evaluate_graph(m, other.policy) - tol
     assert evaluate_graph(m, other.policy) <= plan.upper + tol
+
+
+def test_bad_sizes_and_grid_cells_are_refused():
+    from inference.planning import grid_pomdp
+
+    with pytest.raises(TypeError, match="horizon must be an integer"):
+        optimal_policy(tiger(), 2.0)
+    with pytest.raises(ValueError, match="rounds must be >= 1"):
+        optimal_policy(tiger(), 2, "point_based", search=False, rounds=0)
+    with pytest.raises(ValueError, match=r"goal = \(1, 10\) is outside the 6 x 10 grid"):
+        grid_pomdp(goal=(1, 10))
+    with pytest.raises(ValueError, match="also a penalty cell"):
+        grid_pomdp(goal=(1, 3))

@@ -66,3 +66,17 @@ def test_relabel_product_states_matches_an_explicit_loop():
                                 f2 = product_state_index(labels[d2], lane2, env2, num_lanes,
                                                          num_env)
                                 assert got[a, s, s2] == T[a, f, f2]
+
+
+def test_epochs_with_no_observed_frame_and_bad_labels_are_refused_not_filled():
+    import pytest
+
+    from inference.observation import MISSING
+    from inference.segmentation import overlap
+
+    params = GaussianParams(np.array([[0.0], [3.0]]), np.ones((2, 1, 1)))
+    y = np.array([[[0.1], [2.9]], [[3.0], [3.0]]])
+    mask = np.array([[True, True], [False, False]])
+    np.testing.assert_array_equal(decode_epochs(y, mask, params), [0, MISSING])
+    with pytest.raises(ValueError, match=r"a\[1\] = -1 is not a label in \[0, 2\)"):
+        overlap(np.array([0, -1]), np.array([0, 0]), 2, 1)

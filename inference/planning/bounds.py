@@ -12,6 +12,7 @@ import numpy as np
 
 from inference.planning.trees import _arrays, _check_convention
 from models.pomdp import POMDP
+from models.validation import check_int, check_probability
 
 
 # ---------------------------------------------------------------------------------------------
@@ -108,6 +109,15 @@ def grid_pomdp(rows: int = 6, cols: int = 10, *, goal=(1, 6),
     current state): +1 at the goal, -1 on a penalty cell, 0 elsewhere. b0: uniform on the
     left column. Float64 numpy arrays.
     """
+    rows, cols = check_int("rows", rows, 1), check_int("cols", cols, 2)
+    for name, p in (("slip", slip), ("sensor_noise", sensor_noise)):
+        check_probability(name, p)
+    for name, (r, c) in [("goal", goal)] + [(f"penalties[{i}]", rc)
+                                             for i, rc in enumerate(penalties)]:
+        if not (0 <= r < rows and 0 <= c < cols):
+            raise ValueError(f"{name} = {(r, c)} is outside the {rows} x {cols} grid")
+    if tuple(goal) in {tuple(p) for p in penalties}:
+        raise ValueError(f"goal {tuple(goal)} is also a penalty cell")
     S, dirs = rows * cols, list(GRID_MOVES.values())
     g = goal[0] * cols + goal[1]
 

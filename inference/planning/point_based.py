@@ -343,9 +343,13 @@ def point_based(key, pomdp: POMDP, horizon: int, discount: float, convention: st
             extra = _policy_beliefs(pomdp, policy, rng["expansion"], num_beliefs // 2)
     policy, value, sets = best
     upper = history[-1][1]
+    if upper < value - 1e-6 * max(1.0, abs(value)):  # both are exact bounds: a bug, not noise
+        raise RuntimeError(f"point-based upper bound {upper} is below the exact value {value} "
+                           f"of the returned plan")
+    upper = max(upper, value)  # float rounding only
     info = {"num_beliefs": int(B.shape[0]), "beliefs": B, "rounds": len(history),
             "history": history, "relative_gap": (upper - value) / max(abs(upper), 1e-12),
             "num_distinct_plans": [int(np.unique(np.column_stack([a, c]), axis=0).shape[0])
                                    for _, a, c in sets],
             "fast_informed_bound": fib0}
-    return policy, value, max(upper, value), info
+    return policy, value, upper, info

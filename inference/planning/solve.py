@@ -21,16 +21,17 @@ from inference.planning.trees import (
     evaluate_policies,
 )
 from models.pomdp import POMDP
+from models.validation import check_int
 
 METHODS = ("enumerate", "exact", "point_based")
 DEFAULT_SEED = 0  # the point-based belief set's seed when no key is given
 
 
 def _as_key(key):
-    """A jax key from a key or an int seed (None reads as DEFAULT_SEED, as before)."""
+    """A jax key from a key or an int seed (None reads as DEFAULT_SEED)."""
     if key is None:
         key = DEFAULT_SEED
-    if isinstance(key, (int, np.integer)):
+    if isinstance(key, (int, np.integer)) and not isinstance(key, (bool, np.bool_)):
         return jax.random.PRNGKey(int(key))
     return key
 
@@ -46,9 +47,9 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
 
     Args:
       method: "enumerate" (every tree), "exact" (alpha-vector DP, `prune_method` "lp" /
-        "pointwise" / "none") or "point_based" (a belief set seeded with `num_beliefs`
-        beliefs plus every reachable corner, `sawtooth` refinement of the fast informed upper
-        bound).
+        "pointwise" / "none") or "point_based" (a belief set of at least `num_beliefs`
+        beliefs that always holds every reachable corner, simulated beliefs filling the rest;
+        `sawtooth` refinement of the fast informed upper bound).
       search: point-based only. True: grow the belief set by bound-guided forward search
         (Smith & Simmons 2005) for up to `search_rounds` rounds, until the relative gap
         (upper - value) / |upper| is at most `gap_tol` or the set holds `max_beliefs`
@@ -67,8 +68,11 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
     _check_convention(convention)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    if int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+    horizon = check_int("horizon", horizon, 1)
+    for name, value in (("num_beliefs", num_beliefs), ("rounds", rounds),
+                        ("max_beliefs", max_beliefs), ("search_rounds", search_rounds),
+                        ("max_policies", max_policies), ("max_tree_nodes", max_tree_nodes)):
+        check_int(name, value, 1)
     if not 0.0 <= discount <= 1.0:
         raise ValueError(f"discount must be in [0, 1], got {discount}")
     A, O = pomdp.num_actions, pomdp.num_obs

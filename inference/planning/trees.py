@@ -89,7 +89,8 @@ def enumerate_policies(num_actions: int, num_obs: int, horizon: int, *,
 
 def _check_tree(acts, num_actions: int, num_obs: int, convention: str, batched: bool) -> tuple:
     if not isinstance(acts, (tuple, list)) or len(acts) == 0:
-        raise ValueError("acts must be a non-empty tuple of integer arrays (one per step)")
+        raise (TypeError if not isinstance(acts, (tuple, list)) else ValueError)(
+            "acts must be a non-empty tuple of integer arrays (one per step)")
     out, lead = [], None
     for t, level in enumerate(acts):
         level = np.asarray(level)
@@ -104,7 +105,7 @@ def _check_tree(acts, num_actions: int, num_obs: int, convention: str, batched: 
             elif level.shape[0] != lead:
                 raise ValueError(f"acts[{t}] has {level.shape[0]} trees, acts[0] has {lead}")
         if not np.issubdtype(level.dtype, np.integer):
-            raise ValueError(f"acts[{t}] must hold integers, got dtype {level.dtype}")
+            raise TypeError(f"acts[{t}] must hold integers, got dtype {level.dtype}")
         if level.size and (level.min() < 0 or level.max() >= num_actions):
             raise ValueError(f"acts[{t}] holds actions outside [0, {num_actions})")
         out.append(jnp.asarray(level, dtype=jnp.int32))
