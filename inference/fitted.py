@@ -342,8 +342,8 @@ def decode(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | 
 def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: int = 0,
                              score_mask: Bool[ArrayLike, "N T"] | None = None,
                              y: Float[ArrayLike, "N T D"] | None = None,
-                             ) -> Float[np.ndarray, "C S N B"]:
-    """[C, S, N, B] log p(y_block | earlier frames, f_i, eta_i, theta) of every draw.
+                             ) -> Float[np.ndarray, "C M N B"]:
+    """[C, M, N, B] log p(y_block | earlier frames, f_i, eta_i, theta) of every draw.
 
     Blocks are ``block_frames`` frames long (the last one may be shorter); frames before
     ``skip_frames``, and frames outside ``score_mask`` ([N, T] bool, optional), are

@@ -388,7 +388,7 @@ class BPHMMResult:
 
     def pointwise_log_likelihood(self, *, block_frames: int = 100, skip_frames: int = 0,
                                  score_mask=None) -> np.ndarray:
-        """[C, S, N, B] log p(block | earlier frames of its sequence, draw): the "points" of
+        """[C, M, N, B] log p(block | earlier frames of its sequence, draw): the "points" of
         ``az.loo`` (:func:`inference.fitted.pointwise_log_likelihood` says why blocks)."""
         if score_mask is not None:
             return fitted.pointwise_log_likelihood(self, block_frames=block_frames,
@@ -615,6 +615,9 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     thinning = check_int("thinning", thinning, 1)
     if chain_method not in CHAIN_METHODS:
         raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
+    if devices is not None and chain_method != "sharded" and not shard_sequences:
+        raise ValueError('devices is used only with chain_method="sharded" or '
+                         'shard_sequences=True')
     method, bar = chain_method, progress_bar
     if chain_method == "sharded":
         method = _sharded_chains(_check_devices(devices, 'chain_method="sharded"', num_chains,

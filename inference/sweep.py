@@ -127,7 +127,6 @@ class EmissionFamily:
     def __init__(self, config: BPHMMConfig):
         self.config = config
         self.family = config.emission_family()
-        self.gaussian = config.emission == "gaussian"
 
     def __getattr__(self, name):
         if name == "family":  # not set yet (e.g. while unpickling): no recursion

@@ -138,21 +138,22 @@ def test_vectorized_chains_match_sequential_chains():
 # Bad input
 
 
-@pytest.mark.parametrize("change, match", [
-    (lambda y, m, c: (y[0], m, c), r"y must have shape \[N, T, D\]"),
-    (lambda y, m, c: (y, m[:, :-1], c), "mask must have shape"),
-    (lambda y, m, c: (y, m.astype(int), c), "mask must be boolean"),
-    (lambda y, m, c: (np.where(np.arange(40)[None, :, None] == 7, np.inf, y), m, c),
+@pytest.mark.parametrize("change, error, match", [
+    (lambda y, m, c: (y[0], m, c), ValueError, r"y must have shape \[N, T, D\]"),
+    (lambda y, m, c: (y, m[:, :-1], c), ValueError, "mask must have shape"),
+    (lambda y, m, c: (y, m.astype(int), c), TypeError, "mask must be boolean"),
+    (lambda y, m, c: (np.where(np.arange(40)[None, :, None] == 7, np.inf, y), m, c), ValueError,
      "sequence 0, frame 7"),
     (lambda y, m, c: (y, np.where(np.arange(40)[None] < 39, False, m), c.replace(
-        emission="ar", ar_order=2)), "sequence 0 has 1 observed frames"),
-    (lambda y, m, c: (y, m, "gaussian"), "config must be a BPHMMConfig"),
+        emission="ar", ar_order=2)), ValueError, "sequence 0 has 1 observed frames"),
+    (lambda y, m, c: (y, m, "gaussian"), TypeError, "config must be a BPHMMConfig"),
+    (lambda y, m, c: (y.astype(int), m, c), TypeError, "y must be a floating-point array"),
 ])
-def test_bad_input(change, match):
+def test_bad_input(change, error, match):
     y, mask = tiny_data()
     y = np.nan_to_num(y)
     y, mask, config = change(y, mask, TINY)
-    with pytest.raises((ValueError, TypeError), match=match):
+    with pytest.raises(error, match=match):
         fit_bphmm(jax.random.PRNGKey(0), y, mask, config, 1, 1, progress_bar=False)
 
 
@@ -162,3 +163,7 @@ def test_bad_run_sizes():
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 0)
     with pytest.raises(ValueError, match="chain_method"):
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 1, chain_method="threads")
+    with pytest.raises(ValueError, match="devices is used only with"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 1, devices=jax.devices())
+    with pytest.raises(TypeError, match="num_samples must be an integer"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 2.0)

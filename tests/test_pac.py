@@ -132,20 +132,20 @@ def test_count_transitions_interior_gap_breaks_chain():
 
 
 @pytest.mark.parametrize(
-    "states, actions, mask, match",
+    "states, actions, mask, error, match",
     [
-        (np.array([[0, 3]]), np.array([[0, 0]]), None, r"states\[0, 1\] = 3.*sequence 0, step 1"),
-        (np.array([[0, 1], [1, 0]]), np.array([[0, 0], [2, 0]]), None,
+        (np.array([[0, 3]]), np.array([[0, 0]]), None, ValueError,
+         r"states\[0, 1\] = 3.*sequence 0, step 1"),
+        (np.array([[0, 1], [1, 0]]), np.array([[0, 0], [2, 0]]), None, ValueError,
          r"actions\[1, 0\] = 2.*sequence 1, step 0"),
-        (np.array([[0, 1]]), np.array([[0, 0, 0]]), None, "actions must have shape"),
-        (np.array([[0, 1]]), np.array([[0, 0]]), np.array([[1, 1]]), "mask must be bool"),
-        (np.array([[0.0, 1.0]]), np.array([[0, 0]]), None, "states must be integers"),
+        (np.array([[0, 1]]), np.array([[0, 0, 0]]), None, ValueError, "actions must have shape"),
+        (np.array([[0, 1]]), np.array([[0, 0]]), np.array([[1, 1]]), TypeError,
+         "mask must be bool"),
+        (np.array([[0.0, 1.0]]), np.array([[0, 0]]), None, TypeError, "states must be integers"),
     ],
 )
-def test_count_transitions_errors(states, actions, mask, match):
-    # A wrong dtype is a TypeError, a wrong value or shape a ValueError (models/validation.py).
-    expected = TypeError if match.endswith(("bool", "integers")) else ValueError
-    with pytest.raises(expected, match=match):
+def test_count_transitions_errors(states, actions, mask, error, match):
+    with pytest.raises(error, match=match):
         count_transitions(states, actions, 3, 2, mask)
 
 

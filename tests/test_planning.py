@@ -187,7 +187,6 @@ def test_pruning_never_changes_the_value(x64):
 @pytest.mark.parametrize("convention", ["observe_first", "act_first"])
 def test_point_based_bounds_bracket_exact(convention, x64):
     rng = np.random.default_rng(6)
-    # same shapes for both conventions, so the point-based core compiles once per problem
     problems = [(tiger(), 4, 0.95), (random_pomdp(rng, 5, 3, 3, True), 4, 0.9)]
     for m, H, discount in problems:
         exact = optimal_value(m, H, discount, convention=convention)
