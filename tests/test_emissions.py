@@ -513,7 +513,7 @@ def test_bad_inputs_give_clear_errors():
         em.sample_mniw(jax.random.PRNGKey(0), mniw._replace(col_precision=np.zeros((2, 2))))
     with pytest.raises(ValueError, match=r"order must be >= 1"):
         em.ar_mask(mask, 0)
-    with pytest.raises(TypeError, match=r"order must be a Python int"):
+    with pytest.raises(TypeError, match=r"order must be an integer"):
         em.lagged_design(y, 1.5)
     ap = em.ARParams(np.zeros((3, 2, 2)), cov)
     with pytest.raises(ValueError, match=r"P = 2 columns but D \* order \+ bias"):

@@ -35,6 +35,7 @@ from inference.planning.policy import (
     policy_graph_from_alpha_policy,
     policy_graph_from_tree,
 )
+from models.validation import format_index, is_concrete
 
 __all__ = [
     "PolicyGraph",
@@ -89,10 +90,6 @@ def _robust_value(graph: PolicyGraph, T_lo, T_hi, E_lo, E_hi, R, b0, maximise):
     return jnp.dot(b0, per_state)
 
 
-def _index(idx) -> str:
-    return ", ".join(str(int(i)) for i in idx)
-
-
 def _check_intervals(name: str, lo, hi) -> None:
     """Raise naming the first entry with lo > hi, or the first row whose set is empty."""
     lo, hi = np.asarray(lo), np.asarray(hi)
@@ -100,14 +97,14 @@ def _check_intervals(name: str, lo, hi) -> None:
         raise ValueError(f"{name}_lo has shape {lo.shape} but {name}_hi has {hi.shape}")
     bad = np.argwhere(lo > hi + 1e-9)
     if bad.size:
-        i = _index(bad[0])
-        raise ValueError(f"{name}_lo[{i}] > {name}_hi[{i}] ({lo[tuple(bad[0])]} > "
+        raise ValueError(f"{format_index(name + '_lo', bad[0])} > "
+                         f"{format_index(name + '_hi', bad[0])} ({lo[tuple(bad[0])]} > "
                          f"{hi[tuple(bad[0])]})")
     for side, sums, bad_rows in (("lo", lo.sum(-1), lo.sum(-1) > 1 + 1e-6),
                                  ("hi", hi.sum(-1), hi.sum(-1) < 1 - 1e-6)):
         rows = np.argwhere(bad_rows)
         if rows.size:
-            r = _index(rows[0])
+            r = ", ".join(str(int(i)) for i in rows[0])
             raise ValueError(f"the {name} interval set is empty at row {name}[{r}, :]: "
                              f"sum({name}_{side}[{r}, :]) = {sums[tuple(rows[0])]:.6g}")
 
@@ -122,9 +119,7 @@ def robust_policy_value(graph: PolicyGraph, T_lo, T_hi, E_lo, E_hi, R, b0, *, ma
     args = tuple(jnp.asarray(x) for x in (T_lo, T_hi, E_lo, E_hi, R, b0))
     if graph.convention != "observe_first":
         raise ValueError("the robust certificate follows the observe-first convention")
-    concrete = not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(
-        (graph, args)))
-    if not concrete:
+    if not is_concrete(graph, args):
         return _robust_value(graph, *args, maximise)
     check_graph(graph, args[0].shape[0], args[2].shape[1])
     _check_intervals("T", args[0], args[1])

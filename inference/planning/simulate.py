@@ -13,10 +13,7 @@ import jax.numpy as jnp
 from inference.planning.policy import as_policy_graph
 from inference.planning.trees import _arrays
 from models.pomdp import POMDP
-
-
-def _concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+from models.validation import is_concrete
 
 
 def belief_update(pomdp: POMDP, b, a, o):
@@ -31,7 +28,7 @@ def belief_update(pomdp: POMDP, b, a, o):
     else:
         unnorm = (b @ jnp.asarray(pomdp.T)[a]) * pomdp.observation_tensor()[a, :, o]
     total = unnorm.sum()
-    if _concrete(total) and float(total) <= 0.0:
+    if is_concrete(total) and float(total) <= 0.0:
         raise ValueError(f"observation {o} has probability 0 after action {a} in this belief")
     return unnorm / total
 

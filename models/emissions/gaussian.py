@@ -22,8 +22,6 @@ from models.emissions.wishart import (
     Array,
     as_float_tuple,
     batch_shape,
-    check_finite,
-    check_int,
     check_positive,
     check_spd,
     check_y_mask,
@@ -37,6 +35,7 @@ from models.emissions.wishart import (
     sym,
     weighted_sums,
 )
+from models.validation import check_finite, check_int
 
 __all__ = [
     "NIW",

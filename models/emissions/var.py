@@ -31,8 +31,6 @@ from models.emissions.wishart import (
     Array,
     as_float_tuple,
     batch_shape,
-    check_finite,
-    check_int,
     check_positive,
     check_spd,
     check_y_mask,
@@ -47,6 +45,7 @@ from models.emissions.wishart import (
     sym,
     weighted_sums,
 )
+from models.validation import check_finite, check_int
 
 __all__ = [
     "MNIW",

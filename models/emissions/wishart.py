@@ -20,6 +20,8 @@ from jax import lax
 from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import multigammaln
 
+from models.validation import check_int, concrete_value
+
 Array = jax.Array
 # Matrix products use HIGHEST so accelerators do not drop to TF32.
 HIGHEST = lax.Precision.HIGHEST
@@ -66,14 +68,6 @@ def as_float_tuple(tup, cls):
     return cls(*[f.astype(dtype) for f in fields])
 
 
-def concrete(x) -> np.ndarray | None:
-    """The value of `x` as numpy, or None while tracing (value checks are then skipped)."""
-    try:
-        return np.asarray(x)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        return None
-
-
 def broadcast_prior(prior, num_states: int):
     """Stack an unbatched NIW/MNIW ``num_states`` times along a new leading axis."""
     num_states = check_int("num_states", num_states, 1)
@@ -84,20 +78,12 @@ def broadcast_prior(prior, num_states: int):
 # Validation (outside jit; value checks only on concrete inputs)
 
 
-def check_int(name: str, value, minimum: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be a Python int, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
-
-
 def check_spd(name: str, mat) -> None:
     """Raise a clear error if any matrix in the batch `mat[..., D, D]` is not SPD."""
     shape = jnp.shape(mat)
     if len(shape) < 2 or shape[-1] != shape[-2]:
         raise ValueError(f"{name} must have shape [..., D, D], got {shape}")
-    m = concrete(mat)
+    m = concrete_value(mat)
     if m is None:
         return
     eps = float(np.finfo(m.dtype).eps) if np.issubdtype(m.dtype, np.floating) else 1e-7
@@ -120,19 +106,13 @@ def check_spd(name: str, mat) -> None:
 
 
 def check_positive(name: str, x, bound: float = 0.0, what: str = "> 0") -> None:
-    v = concrete(x)
+    v = concrete_value(x)
     if v is None:
         return
     if not np.all(np.isfinite(v)) or np.any(v <= bound):
         bad = np.argwhere(~(np.isfinite(v) & (v > bound)))
         raise ValueError(f"{name} must be {what}; bad entries at {bad[:5].tolist()} "
                          f"(values {np.asarray(v)[tuple(bad[:5].T)].tolist()})")
-
-
-def check_finite(name: str, x) -> None:
-    v = concrete(x)
-    if v is not None and not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} contains non-finite values")
 
 
 def batch_shape(name: str, *pairs) -> tuple[int, ...]:
@@ -155,7 +135,7 @@ def check_y_mask(y, mask, dim: int | None = None) -> tuple[Array, Array]:
         raise TypeError(f"mask must be boolean (True = observed frame), got dtype {mask.dtype}")
     if dim is not None and y.shape[2] != dim:
         raise ValueError(f"y has D = {y.shape[2]} dimensions but the parameters have D = {dim}")
-    yv, mv = concrete(y), concrete(mask)
+    yv, mv = concrete_value(y), concrete_value(mask)
     if yv is not None and mv is not None:
         bad = mv & ~np.all(np.isfinite(yv), axis=-1)
         if bad.any():
@@ -173,7 +153,7 @@ def check_z(z, shape, num_states: int, mask) -> Array:
         raise ValueError(f"z must have shape [N, T] = {shape}, got {z.shape}")
     if not jnp.issubdtype(z.dtype, jnp.integer):
         raise TypeError(f"z must be an integer array, got dtype {z.dtype}")
-    zv, mv = concrete(z), concrete(mask)
+    zv, mv = concrete_value(z), concrete_value(mask)
     if zv is not None and mv is not None:
         bad = mv & ((zv < 0) | (zv >= num_states))
         if bad.any():
