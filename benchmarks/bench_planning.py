@@ -21,7 +21,7 @@ import numpy as np
 
 from inference.planning import fast_informed_bound, grid_pomdp, optimal_policy
 from models import driving
-from models.pomdp import POMDP, product_observation, tiger
+from models.pomdp import POMDP, tiger
 
 
 def driver_like(seed: int = 0, S: int = 60, A: int = 3, O: int = 60) -> POMDP:
@@ -65,8 +65,7 @@ def bench_point_based(horizons, num_beliefs: int):
 def driver_model(C) -> POMDP:
     """The testbed's true decision model with behaviour observations through confusion C."""
     cfg = driving.DEFAULT_CONFIG
-    dm = driving.decision_model(cfg)
-    return POMDP(T=dm.T, E=product_observation(C, cfg.num_lanes, 2), R=dm.R, b0=dm.b0)
+    return driving.decision_pomdp(C, cfg)
 
 
 def bench_search(num_beliefs: int, grid_max_beliefs: int):

@@ -272,7 +272,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     _stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}) on the learned model", t0)
 
     # True model: testbed T, R, b0; observations = learned decoder on true frames.
-    true_eval = POMDP(T=truth.T, E=product_observation(C, nl, ne), R=truth.R, b0=truth.b0)
+    true_eval = driving.decision_pomdp(C, config)
     v_f = robust.policy_graph_value(graph, true_eval.T, true_eval.E, truth.R, truth.b0)
     plan_true = planning.optimal_policy(true_eval, H, "point_based", key=keys["plan_true"],
                                         num_beliefs=s["num_beliefs"])

@@ -48,7 +48,7 @@ import jax
 import numpy as np
 import scipy.signal
 
-from models.pomdp import product_state_index, product_state_split
+from models.pomdp import POMDP, product_observation, product_state_index, product_state_split
 from models.rng import streams
 
 BEHAVIOURS = ("straight", "turn_left", "turn_right", "phone", "console", "mirror")
@@ -332,6 +332,17 @@ def decision_model(config: TestbedConfig = DEFAULT_CONFIG) -> DecisionModel:
     b0[state_index(STRAIGHT, config.middle_lane, 0, config)] = 1.0 - p_front
     b0[state_index(STRAIGHT, config.middle_lane, 1, config)] = p_front
     return DecisionModel(T=T, R=R, b0=b0, state_names=state_names(config), action_names=ACTIONS)
+
+
+def decision_pomdp(confusion, config: TestbedConfig = DEFAULT_CONFIG) -> POMDP:
+    """The true decision model as a POMDP whose behaviour is observed through `confusion`.
+
+    `confusion[b, j]` = P(observed behaviour j | true behaviour b) (e.g. a decoder's confusion
+    matrix measured on true frames); lane and front vehicle are observed exactly.
+    """
+    dm = decision_model(config)
+    E = product_observation(np.asarray(confusion, np.float64), config.num_lanes, 2)
+    return POMDP(T=dm.T, E=E, R=dm.R, b0=dm.b0)
 
 
 # --------------------------------------------------------------------------- helpers

@@ -9,7 +9,7 @@ import pytest
 from inference.planning import evaluate_graph, optimal_policy, optimal_value, random_perturbation
 from inference.planning.point_based import DEDUP_TOL, reachable_states
 from models import driving
-from models.pomdp import POMDP, product_observation
+from models.pomdp import POMDP
 from tests.problems import random_pomdp, tiger
 
 
@@ -36,9 +36,7 @@ def _reachable_by_sequences(m, H):
 
 
 def _driver(C):
-    cfg = driving.DEFAULT_CONFIG
-    dm = driving.decision_model(cfg)
-    return POMDP(T=dm.T, E=product_observation(C, cfg.num_lanes, 2), R=dm.R, b0=dm.b0)
+    return driving.decision_pomdp(C)
 
 
 NOISY_C = np.full((6, 6), 0.04) + 0.76 * np.eye(6)  # 0.8 on the diagonal, rows sum to 1
