@@ -39,6 +39,7 @@ from jaxtyping import Array, ArrayLike, Float, Int, PRNGKeyArray
 from scipy import stats
 
 from models.emissions import ARParams, VARFamily
+from models.validation import is_concrete
 
 __all__ = [
     "MISSING",
@@ -298,6 +299,8 @@ def _check_params(means, covs):
             f"covs must have shape [K, D, D] = {(num_states, dim, dim)} to match means, "
             f"got {covs.shape}"
         )
+    if not is_concrete(means, covs):  # traced (under jit): shapes only
+        return means, covs
     _check_covs(covs, "covs")
     if not np.all(np.isfinite(np.asarray(means))):
         bad = int(np.argwhere(~np.isfinite(np.asarray(means)))[0, 0])
@@ -423,6 +426,8 @@ def _check_ar_params(params, bias):
                          f"{dim} * r + {int(bias)} for an order r >= 1")
     if covs.shape != (num_states, dim, dim):
         raise ValueError(f"params.cov must have shape {(num_states, dim, dim)}, got {covs.shape}")
+    if not is_concrete(coef, covs):  # traced (under jit): shapes only
+        return coef, covs, order
     _check_covs(covs, "params.cov")
     if not np.all(np.isfinite(np.asarray(coef))):
         raise ValueError("params.coef must be finite")

@@ -38,3 +38,28 @@ def test_public_names_import_and_annotations_resolve(module):
     if hasattr(mod, "__all__"):
         missing = [n for n in mod.__all__ if not hasattr(mod, n)]
         assert not missing, f"{module}.__all__ lists names it does not define: {missing}"
+
+
+def test_array_functions_run_under_jit():
+    """Value checks are skipped for traced inputs, so the array functions can be jitted."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from inference import hmm
+    from inference.observation import MISSING, ml_decode, ml_decode_ar
+    from models.emissions import ARParams, GaussianParams, gaussian_log_likelihood
+
+    means = jnp.asarray([[0.0, 0.0], [3.0, 3.0]])
+    covs = jnp.broadcast_to(jnp.eye(2), (2, 2, 2))
+    y = jnp.asarray([[0.1, -0.2], [2.9, 3.2], [jnp.nan, 0.0]])
+    np.testing.assert_array_equal(jax.jit(ml_decode)(y, means, covs), [0, 1, MISSING])
+    params = ARParams(jnp.zeros((2, 2, 3)).at[1, :, 2].set(3.0), covs)  # VAR(1) + bias
+    decode_ar = jax.jit(lambda y, lags, p: ml_decode_ar(y, lags, p, bias=True))
+    np.testing.assert_array_equal(decode_ar(y[:2], jnp.zeros((2, 1, 2)), params), [0, 1])
+    mask = jnp.ones((1, 3), bool)
+    ll = jax.jit(gaussian_log_likelihood)(GaussianParams(means, covs), jnp.nan_to_num(y)[None],
+                                          mask)
+    log_marginal, _ = jax.jit(hmm.forward_filter)(jnp.log(jnp.full(2, 0.5)),
+                                                  jnp.log(jnp.full((2, 2), 0.5)), ll, mask)
+    assert np.isfinite(np.asarray(log_marginal)).all()
