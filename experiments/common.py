@@ -102,11 +102,15 @@ def check_scale(scale: str) -> str:
     return scale
 
 
-def parse_args(description: str, argv=None) -> argparse.Namespace:
+def parse_args(description: str, argv=None, extra=None) -> argparse.Namespace:
+    """The experiments' one command line: --scale, --seed, --out-dir, plus what `extra(parser)`
+    adds for one script."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--scale", choices=SCALES, default="default")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out-dir", type=Path, default=FIGURES)
+    if extra is not None:
+        extra(parser)
     return parser.parse_args(argv)
 
 

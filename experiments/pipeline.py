@@ -40,6 +40,7 @@ import numpy as np
 from experiments.common import (
     FIGURES,
     check_scale,
+    parse_args,
     save_outputs,
     use_agg_backend,
     write_json,
@@ -502,15 +503,12 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
 
 
 def main(argv=None):
-    import argparse
+    def labels_option(parser):
+        parser.add_argument("--labels", type=Path, default=None,
+                            help="JSON mapping learned state -> behaviour "
+                                 "(see pipeline_labels.json)")
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scale", choices=("tiny", "default", "paper"), default="default")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out-dir", type=Path, default=FIGURES)
-    parser.add_argument("--labels", type=Path, default=None,
-                        help="JSON mapping learned state -> behaviour (see pipeline_labels.json)")
-    args = parser.parse_args(argv)
+    args = parse_args(__doc__.splitlines()[0], argv, labels_option)
     run(scale=args.scale, seed=args.seed, out_dir=args.out_dir, labels_path=args.labels)
 
 
