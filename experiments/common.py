@@ -73,6 +73,16 @@ def write_json(path: Path, data: dict) -> Path:
     return _atomic_write(path, write)
 
 
+def write_text(path: Path, text: str) -> Path:
+    """Write `text` to `path` atomically (temp file + rename)."""
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+
+    return _atomic_write(path, write)
+
+
 def save_figure(fig, path: Path, **kwargs) -> Path:
     """Save a matplotlib figure atomically and close it."""
     import matplotlib.pyplot as plt

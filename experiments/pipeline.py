@@ -148,18 +148,82 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     return C
 
 
+def fit_states(key, y, mask, s: dict, epoch_frames: int):
+    """BP-HMM fit at the scale settings `s` and the persistent learned states.
+
+    y `[N, T, D]` standardised (zeros at masked frames), mask `[N, T]`. Returns (fit, bp_config,
+    segmentation `[N, T]`, num_ids, mean dwell per id, persistent state ids): a POMDP state
+    must persist across decisions, so learned states whose runs are shorter than one decision
+    epoch (`epoch_frames`) on average (transition poses between behaviours) are left out of
+    S_D; their frames are decoded into the persistent states.
+    """
+    from inference.gibbs import fit_bphmm
+    from inference.segmentation import mean_dwell
+    from models.bphmm import BPHMMConfig
+
+    # 120 Hz markers: VAR coefficients near the identity, so the coefficient prior is centred
+    # on the pooled fit (models.bphmm.BPHMMConfig.prior_coef_from explains the measurement).
+    bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
+                            ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
+                            prior_coef_from="data")
+    fit = fit_bphmm(key, y, mask, bp_config, s["num_warmup"], s["num_samples"],
+                    num_chains=s["num_chains"], progress_bar=True)
+    segmentation = np.asarray(fit.segmentation)
+    # Ids >= num_states can occur at masked frames only (imputed states never seen at a real
+    # frame).
+    num_ids = int(segmentation.max()) + 1
+    dwell = mean_dwell(segmentation, mask, num_ids)
+    persistent = np.flatnonzero(dwell >= epoch_frames)
+    if len(persistent) == 0:
+        raise RuntimeError(f"no learned state persists for one decision epoch (mean runs "
+                           f"{np.round(dwell, 1).tolist()} frames); run the sampler longer")
+    return fit, bp_config, segmentation, num_ids, dwell, persistent
+
+
+def learned_gaussians(fit, bp_config, y, mask, segmentation, persistent):
+    """One Gaussian per persistent state, for the paper's ML decision rule.
+
+    With Gaussian emissions they are the learned emission parameters; with VAR emissions (whose
+    likelihood needs the lagged frames, so it cannot decode a single frame) they are the mean
+    and covariance of the frames each persistent state was assigned.
+    """
+    from models.emissions import GaussianParams
+
+    if bp_config.emission == "gaussian":
+        learned = fit.emission_params()
+        return GaussianParams(np.asarray(learned.mean)[persistent],
+                              np.asarray(learned.cov)[persistent])
+    return state_gaussians(y, mask, segmentation, persistent)
+
+
+def pac_stage(counts, horizon: int, reward_max: float):
+    """PAC report and planning model from transition counts `[A, S, S]`.
+
+    Returns (estimate, certified epsilon, samples missing for epsilon = 1, the joint confidence
+    set, T_hat for planning). The confidence set holds for every entry of every visited row at
+    once (exact binomial intervals + Bonferroni); unvisited rows are the whole simplex. Planning
+    needs a full model: unvisited rows are planned with a uniform row.
+    """
+    from inference import pac
+
+    estimate = pac.estimate_transitions(counts)
+    certified = pac.certified_epsilon(counts, horizon, reward_max, DELTA)
+    problem1 = pac.plan_samples(counts, horizon, reward_max, DELTA, epsilon=1.0)
+    box = pac.transition_confidence_set(counts, DELTA)
+    S = counts.shape[-1]
+    T_hat = np.where(estimate.unvisited[..., None], 1.0 / S, estimate.T_hat)
+    return estimate, certified, problem1, box, T_hat
+
+
 def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
                  out_dir: Path = FIGURES) -> tuple[dict, dict]:
     """Run every stage; return (report, extras), extras holding what the figures need."""
     import jax
 
     from inference import pac, planning, robust
-    from inference.gibbs import fit_bphmm
     from inference.observation import MISSING, observation_matrix
-    from inference.segmentation import decode_epochs, label_states, mean_dwell, normalised_hamming
+    from inference.segmentation import decode_epochs, label_states, normalised_hamming
     from models import driving
-    from models.bphmm import BPHMMConfig
-    from models.emissions import GaussianParams
     from models.pomdp import POMDP, product_observation, relabel_product_states
     from models.recordings import standardise
 
@@ -174,27 +238,10 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     y = np.where(demos.mask[..., None], y, 0.0)
     _stage("demonstrations generated", t0)
 
-    # 120 Hz markers: VAR coefficients near the identity, so the coefficient prior is centred
-    # on the pooled fit (models.bphmm.BPHMMConfig.prior_coef_from explains the measurement).
-    bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
-                            ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
-                            prior_coef_from="data")
-    fit = fit_bphmm(keys["fit"], y, demos.mask, bp_config, s["num_warmup"], s["num_samples"],
-                    num_chains=s["num_chains"], progress_bar=True)
-    segmentation = np.asarray(fit.segmentation)
-    K_all = int(fit.num_states)
-    # Ids >= K_all can occur at masked frames only (imputed states never seen at a real frame).
-    num_ids = int(segmentation.max()) + 1
+    fit, bp_config, segmentation, num_ids, dwell, persistent = fit_states(
+        keys["fit"], y, demos.mask, s, config.epoch_frames)
+    K_all, K = int(fit.num_states), len(persistent)
     hamming = normalised_hamming(demos.behaviour, segmentation, demos.mask)
-    # A POMDP state must persist across decisions: learned states whose runs are shorter than
-    # one decision epoch on average (transition poses between behaviours) are reported but
-    # left out of S_D; their frames are decoded into the persistent states.
-    dwell = mean_dwell(segmentation, demos.mask, num_ids)
-    persistent = np.flatnonzero(dwell >= config.epoch_frames)
-    K = len(persistent)
-    if K == 0:
-        raise RuntimeError(f"no learned state persists for one decision epoch (mean runs "
-                           f"{np.round(dwell, 1).tolist()} frames); run the sampler longer")
     _stage(f"BP-HMM: {K_all} states ({K} persistent), Hamming {hamming:.4f}", t0)
 
     nb = len(driving.BEHAVIOURS)
@@ -216,16 +263,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                                                                 & (dwell < config.epoch_frames))]})
     one_to_one = K == nb and len(set(labels.tolist())) == nb
 
-    # The ML decision rule of the paper needs one Gaussian per state. With Gaussian emissions
-    # they are the learned emission parameters; with VAR emissions (whose likelihood needs the
-    # lagged frames, so it cannot decode a single frame) they are the mean and covariance of
-    # the frames each persistent state was assigned.
-    if bp_config.emission == "gaussian":
-        learned = fit.emission_params()
-        params = GaussianParams(np.asarray(learned.mean)[persistent],
-                                np.asarray(learned.cov)[persistent])
-    else:
-        params = state_gaussians(y, demos.mask, segmentation, persistent)
+    params = learned_gaussians(fit, bp_config, y, demos.mask, segmentation, persistent)
     obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
                              simultaneous="matrix")
     E_D = np.asarray(obs.probs, np.float64)
@@ -241,21 +279,13 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     S = K * nl * ne
     states = pac.product_index(decoded, log.lane, log.front, nl, ne)
     counts = np.asarray(pac.count_transitions(states, log.actions, S, na, decodable))
-    estimate = pac.estimate_transitions(counts)
     decode_accuracy = float(np.mean(labels[decoded[decodable]] == log.behaviour[decodable]))
     _stage("transitions counted", t0)
 
     truth = driving.decision_model(config)
     H, Rmax = s["horizon"], float(np.max(np.abs(truth.R)))
-    certified = pac.certified_epsilon(counts, H, Rmax, DELTA)
-    problem1 = pac.plan_samples(counts, H, Rmax, DELTA, epsilon=1.0)
-    # Confidence set holding for every entry of every visited row at once (exact binomial
-    # intervals + Bonferroni); unvisited rows are the whole simplex.
-    box = pac.transition_confidence_set(counts, DELTA)
+    estimate, certified, problem1, box, T_hat = pac_stage(counts, H, Rmax)
     T_lo, T_hi = box.lower, box.upper
-    # Planning needs a full model: unvisited rows are planned with a uniform row (reported as
-    # `unvisited_pairs`; the robust certificate gives them the whole simplex).
-    T_hat = np.where(estimate.unvisited[..., None], 1.0 / S, estimate.T_hat)
     _stage("PAC report", t0)
 
     # Learned model (S_D = persistent states, indexed 0..K-1): rewards and start distribution
