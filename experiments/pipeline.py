@@ -1,6 +1,8 @@
 """End to end (paper Fig. 1 and Problem 1): learn the driver POMDP, plan on it, check on the truth.
 
     python -m experiments.pipeline [--scale tiny|default|paper] [--seed 0] [--labels FILE]
+    python -m experiments.pipeline --data FILE [--labels FILE] [--rewards FILE]
+                                   [--epoch-frames F] [--scale ...] [--seed S] [--out-dir DIR]
 
 Stages (`STAGES`, also drawn as the `framework` figure):
 1. demonstrations from the testbed (`models.driving.demonstrations`), standardised;
@@ -27,6 +29,25 @@ Stages (`STAGES`, also drawn as the `framework` figure):
    `optimistic_value_bound - V_lower` as a certified bound on the loss.
 
 Outputs: `segmentation`, `mcmc_diagnostics` and `pipeline` (PNG + JSON each).
+
+With `--data FILE` (`run_data`) the pipeline runs on a user's recordings (`models.recordings`
+CSV / NPZ, loaded with `nan_policy="mask"`, which must have the `lane`, `front` and `action`
+columns) and skips every stage that needs the testbed's truth (`SKIPPED_TRUTH_STAGES`: Hamming
+distance, epoch decoding accuracy, the confusion measured on true frames, V^f and V^g on the
+true model, the comparison with the true T and E). The other stages run as above at the same
+`SCALE_SETTINGS`: standardise, fit, persistent states, labels (`--labels`; without it each
+persistent state k is its own behaviour `state<k>`, written to `pipeline_labels.json`), the
+observation function, epochs of `--epoch-frames` frames (default: the testbed's) cut from each
+sequence and decoded by `inference.segmentation.decode_epochs` (lane, front vehicle and action
+read at each epoch's first frame; epochs decoding to `MISSING` are not counted), transition
+counts, the PAC report, planning and the robust certificate. The number of lanes is the data's
+largest lane + 1, the number of actions its largest action + 1; the start distribution is the
+decoded state of each sequence's first decodable epoch. Rewards come from `--rewards`
+(`load_rewards`: `{"behaviours": {"<name>": {"clear": [r per action], "front": [r per
+action]}}}`, "front" when a vehicle is in front), or, when every label is a testbed behaviour,
+from the testbed's reward table. Outputs in `--out-dir`: `pipeline_data.json` (the report, with
+a `skipped` list), `pipeline_data.pomdp` (the learned POMDP in Cassandra's format) and
+`segmentation_data.png`.
 """
 
 from __future__ import annotations
@@ -41,9 +62,11 @@ from experiments.common import (
     FIGURES,
     check_scale,
     parse_args,
+    save_figure,
     save_outputs,
     use_agg_backend,
     write_json,
+    write_text,
 )
 
 OUTPUTS = ("segmentation", "mcmc_diagnostics", "pipeline")
@@ -376,22 +399,29 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     return report, extras
 
 
-def plot_segmentation(demos, segmentation, labels, behaviours):
+def plot_segmentation(demos, segmentation, labels, behaviours, *, truth: bool = True):
+    """Learned segmentation in behaviour colours, above the true one when `truth`."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    colours = plt.get_cmap("tab10").colors[: len(behaviours)]
+    n = len(behaviours)
+    colours = (plt.get_cmap("tab10").colors[:n] if n <= 10
+               else [plt.get_cmap("hsv")(i / n) for i in range(n)])
     cmap = ListedColormap(colours)
     N = demos.y.shape[0]
     fig, axes = plt.subplots(N, 1, figsize=(10, 1.0 * N + 0.8), squeeze=False)
     for i, ax in enumerate(axes[:, 0]):
         # Transient learned states (label -1) show as blank, like dropouts.
         learned_as_behaviour = np.where(demos.mask[i], labels[segmentation[i]], -1)
-        rows = np.stack([demos.behaviour[i], learned_as_behaviour]).astype(float)
+        rows = (np.stack([demos.behaviour[i], learned_as_behaviour]) if truth
+                else learned_as_behaviour[None]).astype(float)
         rows[rows < 0] = np.nan
         ax.imshow(rows, aspect="auto", interpolation="nearest", cmap=cmap, vmin=-0.5,
                   vmax=len(behaviours) - 0.5)
-        ax.set_yticks([0, 1], ["truth", "learned"])
+        if truth:
+            ax.set_yticks([0, 1], ["truth", "learned"])
+        else:
+            ax.set_yticks([0], ["learned"])
         ax.set_ylabel(f"seq {i}", rotation=0, ha="right", va="center")
         if i < N - 1:
             ax.set_xticks([])
@@ -532,14 +562,309 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
     return report
 
 
+# --------------------------------------------------------------------------- the user's data
+
+DATA_COLUMNS = ("lane", "front", "action")
+DATA_OUTPUTS = ("pipeline_data.json", "pipeline_data.pomdp", "pipeline_labels.json",
+                "segmentation_data.png")
+SKIPPED_TRUTH_STAGES = (
+    {"stage": "hamming", "reason": "Hamming distance to the true behaviours needs the true "
+                                   "segmentation; recordings have none"},
+    {"stage": "epoch_decode_accuracy", "reason": "needs the true behaviour of each epoch"},
+    {"stage": "measured_confusion", "reason": "E measured on true frames needs the true "
+                                              "behaviours' frame distributions"},
+    {"stage": "V_f_true", "reason": "V^f of the planned policy on the true model needs the "
+                                    "true T, E and R"},
+    {"stage": "V_g_true", "reason": "V^g (the optimum on the true model) needs the true model"},
+    {"stage": "true_T_E_comparison", "reason": "max |T_hat - T|, coverage of the true T by the "
+                                               "confidence set and |E_learned - E_true| need "
+                                               "the true T and E"},
+)
+
+
+def load_rewards(path: Path, behaviours, num_actions: int) -> dict:
+    """Read a rewards file: `{"behaviours": {name: {"clear": [r per action], "front": [...]}}}`.
+
+    "clear" is the reward of each action when no vehicle is in front (front = 0), "front" when
+    one is (front = 1). Every name of `behaviours` must be given, with `num_actions` finite
+    numbers per list. Returns {name: float64 array [2, num_actions]} (row = front).
+    """
+    table = json.loads(Path(path).read_text())
+    if not isinstance(table, dict) or not isinstance(table.get("behaviours"), dict):
+        raise ValueError(f"{path}: expected an object with a 'behaviours' object, e.g. "
+                         f'{{"behaviours": {{"name": {{"clear": [...], "front": [...]}}}}}}')
+    rewards = {}
+    for name in behaviours:
+        entry = table["behaviours"].get(name)
+        if not isinstance(entry, dict):
+            raise ValueError(f"{path}: no rewards for behaviour {name!r}")
+        rows = []
+        for key in ("clear", "front"):
+            row = np.asarray(entry.get(key, []), dtype=np.float64)
+            if row.shape != (num_actions,) or not np.all(np.isfinite(row)):
+                raise ValueError(f"{path}: behaviours.{name}.{key} must be {num_actions} finite "
+                                 f"numbers (one per action), got {entry.get(key)!r}")
+            rows.append(row)
+        rewards[name] = np.stack(rows)
+    return rewards
+
+
+def testbed_rewards(behaviours, num_actions: int) -> dict:
+    """The testbed's reward table for testbed behaviour names, as `load_rewards` returns it."""
+    from models import driving
+
+    if num_actions != len(driving.ACTIONS):
+        raise ValueError(f"the testbed's reward table has {len(driving.ACTIONS)} actions "
+                         f"{driving.ACTIONS}, the data {num_actions}; pass --rewards")
+    table = np.asarray(driving.TestbedConfig().reward_table, dtype=np.float64)
+    return {name: table[driving.reward_category(driving.BEHAVIOURS.index(name), np.arange(2))]
+            for name in behaviours}
+
+
+def epochs_of(rec, epoch_frames: int, y):
+    """Cut each sequence into epochs of `epoch_frames` frames (the last one padded, masked).
+
+    Returns frames `[N, E, F, D]`, mask `[N, E, F]`, lane / front / action `[N, E]` taken at
+    each epoch's first frame, and valid `[N, E]` (the first frame lies inside the sequence).
+    """
+    N, T, D = y.shape
+    F = int(epoch_frames)
+    E = -(-T // F)
+    pad = E * F - T
+    frames = np.pad(y, ((0, 0), (0, pad), (0, 0))).reshape(N, E, F, D)
+    mask = np.pad(rec.mask, ((0, 0), (0, pad))).reshape(N, E, F)
+    first = np.arange(E) * F
+    valid = first[None, :] < np.asarray(rec.lengths)[:, None]
+    cols = {name: np.where(valid, getattr(rec, name)[:, np.minimum(first, T - 1)], 0)
+            for name in DATA_COLUMNS}
+    return frames, mask & valid[..., None], cols["lane"], cols["front"], cols["action"], valid
+
+
+def run_data_pipeline(data_path: Path, *, scale: str = "default", seed: int = 0,
+                      labels_path: Path | None = None, rewards_path: Path | None = None,
+                      epoch_frames: int | None = None, out_dir: Path = FIGURES):
+    """The pipeline on recordings without truth; return (report, extras).
+
+    Runs standardisation, the BP-HMM fit, labelling, the observation function, transition
+    counts on the recording's own epochs, the PAC report, planning and the robust certificate;
+    the stages that need the testbed's truth are listed in the report's "skipped".
+    """
+    import jax
+
+    from inference import pac, planning, robust
+    from inference.observation import MISSING, observation_matrix
+    from inference.segmentation import decode_epochs
+    from models import driving
+    from models.pomdp import POMDP, product_observation, to_cassandra
+    from models.recordings import load_recordings, standardise
+
+    s = SCALE_SETTINGS[check_scale(scale)]
+    F = driving.TestbedConfig().epoch_frames if epoch_frames is None else int(epoch_frames)
+    if F < 1:
+        raise ValueError(f"--epoch-frames must be >= 1, got {F}")
+    rec = load_recordings(data_path, nan_policy="mask", min_length=s["ar_order"] + 1)
+    missing = [name for name in DATA_COLUMNS if getattr(rec, name) is None]
+    if missing:
+        raise ValueError(f"{data_path}: the pipeline needs the columns {list(DATA_COLUMNS)}; "
+                         f"missing: {missing}")
+    keys = dict(zip(("fit", "obs", "plan"), jax.random.split(jax.random.PRNGKey(seed), 3)))
+    t0 = [time.perf_counter()]
+    out_dir = Path(out_dir)
+
+    y, _ = standardise(rec.y, rec.mask)
+    y = np.where(rec.mask[..., None], y, 0.0)
+    inside = np.arange(y.shape[1])[None, :] < rec.lengths[:, None]
+    nl = int(rec.lane[inside].max()) + 1
+    na = int(rec.action[inside].max()) + 1
+    ne = 2
+    _stage(f"{rec.y.shape[0]} recordings loaded ({int(rec.mask.sum())} observed frames, "
+           f"{nl} lanes, {na} actions)", t0)
+
+    fit, bp_config, segmentation, num_ids, dwell, persistent = fit_states(
+        keys["fit"], y, rec.mask, s, F)
+    K_all, K = int(fit.num_states), len(persistent)
+    transient = np.flatnonzero((dwell > 0) & (dwell < F))
+    _stage(f"BP-HMM: {K_all} states ({K} persistent)", t0)
+
+    if labels_path is not None:
+        mapping = json.loads(Path(labels_path).read_text())["labels"]
+        behaviours = list(dict.fromkeys(mapping.values()))
+        labels = load_labels(labels_path, persistent, behaviours)
+        label_source = str(labels_path)
+    else:
+        behaviours = [f"state{int(k)}" for k in persistent]
+        labels = np.arange(K)
+        label_source = "one behaviour per persistent state"
+        write_json(out_dir / "pipeline_labels.json", {
+            "comment": "BP-HMM state (segmentation id) -> behaviour, for the persistent "
+                       "states; edit and rerun with --labels this_file",
+            "labels": {str(int(k)): behaviours[i] for i, k in enumerate(persistent)},
+            "transient_states": [int(k) for k in transient]})
+    used = [behaviours[int(b)] for b in labels]
+    if rewards_path is not None:
+        rewards = load_rewards(rewards_path, sorted(set(used)), na)
+        reward_source = str(rewards_path)
+    elif all(name in driving.BEHAVIOURS for name in used):
+        rewards = testbed_rewards(sorted(set(used)), na)
+        reward_source = "testbed reward table (models.driving.reward_category)"
+    else:
+        raise ValueError(f"behaviours {sorted(set(used) - set(driving.BEHAVIOURS))} are not "
+                         f"the testbed's {driving.BEHAVIOURS}: pass --rewards FILE "
+                         f'({{"behaviours": {{"<name>": {{"clear": [r per action], '
+                         f'"front": [r per action]}}}}}})')
+
+    params = learned_gaussians(fit, bp_config, y, rec.mask, segmentation, persistent)
+    obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
+                             simultaneous="matrix")
+    E_D = np.asarray(obs.probs, np.float64)
+    E_D_lo = np.asarray(obs.simultaneous_lower, np.float64)
+    E_D_hi = np.asarray(obs.simultaneous_upper, np.float64)
+    _stage("observation function", t0)
+
+    frames, emask, lane, front, action, valid = epochs_of(rec, F, y)
+    N, E = valid.shape
+    decoded = decode_epochs(frames.reshape(N * E, F, -1), emask.reshape(N * E, F),
+                            params).reshape(N, E)
+    decodable = valid & (decoded != MISSING)  # epochs with no observed frame are not counted
+    if not decodable.any():
+        raise ValueError(f"{data_path}: no epoch of {F} frames has an observed frame")
+    S = K * nl * ne
+    states = pac.product_index(np.maximum(decoded, 0), lane, front, nl, ne)
+    counts = np.asarray(pac.count_transitions(states, action, S, na, decodable))
+    _stage(f"transitions counted ({int(counts.sum())} from {int(decodable.sum())} epochs)", t0)
+
+    d_l, lane_l, env_l = pac.split_index(np.arange(S), nl, ne)
+    R_l = np.stack([rewards[used[d]][f] for d, f in zip(d_l, env_l)])  # [S, A]
+    H, Rmax = s["horizon"], float(max(np.max(np.abs(R_l)), 1e-12))
+    estimate, certified, problem1, box, T_hat = pac_stage(counts, H, Rmax)
+    T_lo, T_hi = box.lower, box.upper
+    _stage("PAC report", t0)
+
+    # Start distribution: the decoded state of each sequence's first decodable epoch.
+    first = np.argmax(decodable, axis=1)
+    starts = states[np.arange(N), first][decodable.any(axis=1)]
+    b0_l = np.bincount(starts, minlength=S).astype(np.float64)
+    b0_l /= b0_l.sum()
+    E_full = product_observation(E_D, nl, ne)
+    state_names = tuple(f"s{int(persistent[d])}_lane{lane_}_{'front' if f else 'clear'}"
+                        for d, lane_, f in zip(d_l, lane_l, env_l))
+    learned = POMDP(T=T_hat, E=E_full, R=R_l, b0=b0_l, state_names=state_names,
+                    action_names=tuple(f"a{a}" for a in range(na)),
+                    obs_names=tuple(f"o_{name}" for name in state_names))
+    plan = planning.optimal_policy(learned, H, "point_based", key=keys["plan"],
+                                   num_beliefs=s["num_beliefs"])
+    graph = robust.policy_graph_from_alpha_policy(plan.policy)
+    E_lo, E_hi = product_observation(E_D_lo, nl, ne), product_observation(E_D_hi, nl, ne)
+    v_lower = robust.robust_policy_value(graph, T_lo, T_hi, E_lo, E_hi, R_l, b0_l)
+    v_upper = robust.robust_policy_value(graph, T_lo, T_hi, E_lo, E_hi, R_l, b0_l, maximise=True)
+    v_star_upper = robust.optimistic_value_bound(T_lo, T_hi, R_l, b0_l, H)
+    _stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}); certificate", t0)
+
+    pomdp_path = write_text(out_dir / "pipeline_data.pomdp", to_cassandra(learned))
+    report = {
+        "data": str(data_path), "scale": scale, "seed": seed, "horizon": H, "delta": DELTA,
+        "reward_max": Rmax, "reward_source": reward_source,
+        "num_sequences": int(N), "observed_frames": int(rec.mask.sum()),
+        "epoch_frames": F, "num_lanes": nl, "num_lanes_source": "max lane in the data + 1",
+        "num_actions": na, "num_actions_source": "max action in the data + 1",
+        "learned_num_states": K, "bphmm_num_states": K_all,
+        "transient_states": {str(int(k)): {
+            "mean_dwell_frames": float(dwell[k]),
+            "frame_share": float(np.mean(segmentation[rec.mask] == k))} for k in transient},
+        "num_states_posterior": {str(k): float(v) for k, v in fit.num_states_posterior.items()},
+        "persistent_states": [int(k) for k in persistent],
+        "labels": used, "label_source": label_source,
+        "pomdp": {"num_states": S, "num_actions": na, "num_obs": int(E_full.shape[-1]),
+                  "file": pomdp_path.name, "start": "first decodable epoch of each sequence"},
+        "num_epochs": int(valid.sum()), "decoded_epochs": int(decodable.sum()),
+        "num_transitions": int(counts.sum()),
+        "unvisited_pairs": int(estimate.unvisited.sum()), "num_pairs": int(estimate.unvisited.size),
+        "unvisited_rows_planned_as": "uniform", "confidence_set": box.method + " + Bonferroni",
+        "min_visits": int(estimate.visits.min()),
+        "median_visits": float(np.median(estimate.visits)),
+        "observation": {"mc_samples_per_state": s["mc_samples"], "E_learned": E_D},
+        "certified_epsilon_paper_theorem2": certified.epsilon["paper"],
+        "certified_epsilon": dict(certified.epsilon),
+        "samples_missing_for_epsilon_1": dict(problem1.total_missing),
+        "V_f_learned_model": float(plan.value), "V_learned_model_upper": float(plan.upper),
+        "robust_V_f_lower": v_lower, "robust_V_f_upper": v_upper,
+        "optimistic_V_star_upper": v_star_upper,
+        "certified_loss_bound": v_star_upper - v_lower,
+        "skipped": [dict(entry) for entry in SKIPPED_TRUTH_STAGES],
+    }
+    write_json(out_dir / "pipeline_data.json", report)
+    full_labels = np.full(num_ids, -1)
+    full_labels[persistent] = labels
+    extras = {"rec": rec, "segmentation": segmentation, "labels": full_labels,
+              "behaviours": behaviours, "counts": counts, "pomdp": learned}
+    return report, extras
+
+
+def print_data_table(report) -> None:
+    """The short summary of a run on recordings."""
+    pomdp = report["pomdp"]
+    rows = [
+        ("states learned (persistent / all)",
+         f"{report['learned_num_states']} / {report['bphmm_num_states']}"),
+        ("POMDP |S|, |A|, |O|", f"{pomdp['num_states']}, {pomdp['num_actions']}, "
+                                f"{pomdp['num_obs']}"),
+        ("epochs decoded / transitions", f"{report['decoded_epochs']} / "
+                                         f"{report['num_transitions']}"),
+        ("unvisited (s, a) pairs", f"{report['unvisited_pairs']} / {report['num_pairs']}"),
+        ("value on the learned model", f"{report['V_f_learned_model']:.4f} "
+                                       f"(upper {report['V_learned_model_upper']:.4f})"),
+        ("robust [V_lower, V_upper]", f"[{report['robust_V_f_lower']:.4f}, "
+                                      f"{report['robust_V_f_upper']:.4f}]"),
+        ("certified loss bound (robust)", f"{report['certified_loss_bound']:.4f}"),
+        ("certified eps, Theorem 2 (paper)", f"{report['certified_epsilon_paper_theorem2']:.4g}"),
+        ("skipped (need the truth)", ", ".join(e["stage"] for e in report["skipped"])),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"  {name.ljust(width)}  {value}")
+
+
+def run_data(data_path: Path, *, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
+             labels_path: Path | None = None, rewards_path: Path | None = None,
+             epoch_frames: int | None = None) -> dict:
+    """`run_data_pipeline`, then the segmentation figure and the table; return the report."""
+    use_agg_backend()
+    report, extras = run_data_pipeline(data_path, scale=scale, seed=seed,
+                                       labels_path=labels_path, rewards_path=rewards_path,
+                                       epoch_frames=epoch_frames, out_dir=out_dir)
+    save_figure(plot_segmentation(extras["rec"], extras["segmentation"], extras["labels"],
+                                  extras["behaviours"], truth=False),
+                Path(out_dir) / "segmentation_data.png")
+    print_data_table(report)
+    return report
+
+
 def main(argv=None):
-    def labels_option(parser):
+    def data_options(parser):
         parser.add_argument("--labels", type=Path, default=None,
                             help="JSON mapping learned state -> behaviour "
                                  "(see pipeline_labels.json)")
+        parser.add_argument("--data", type=Path, default=None,
+                            help="run on these recordings (.csv / .npz, models.recordings "
+                                 "format, with lane, front and action columns) instead of "
+                                 "the testbed; stages that need the truth are skipped")
+        parser.add_argument("--rewards", type=Path, default=None,
+                            help='with --data: JSON {"behaviours": {name: {"clear": [r per '
+                                 'action], "front": [r per action]}}}')
+        parser.add_argument("--epoch-frames", type=int, default=None,
+                            help="with --data: frames per decision epoch (default: the "
+                                 "testbed's epoch_frames)")
 
-    args = parse_args(__doc__.splitlines()[0], argv, labels_option)
-    run(scale=args.scale, seed=args.seed, out_dir=args.out_dir, labels_path=args.labels)
+    args = parse_args(__doc__.splitlines()[0], argv, data_options)
+    if args.data is None:
+        for name in ("rewards", "epoch_frames"):
+            if getattr(args, name) is not None:
+                raise SystemExit(f"--{name.replace('_', '-')} needs --data")
+        run(scale=args.scale, seed=args.seed, out_dir=args.out_dir, labels_path=args.labels)
+    else:
+        run_data(args.data, scale=args.scale, seed=args.seed, out_dir=args.out_dir,
+                 labels_path=args.labels, rewards_path=args.rewards,
+                 epoch_frames=args.epoch_frames)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,123 @@
+"""The pipeline on recordings without truth (`--data`), end to end on a testbed recording (tiny)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import pipeline
+from models import driving
+from models.pomdp import from_cassandra
+from models.recordings import make_recordings, save_recordings
+
+SKIPPED = {"hamming", "V_f_true", "V_g_true", "true_T_E_comparison"}
+
+
+def _recording(path, *, with_action=True):
+    s = pipeline.SCALE_SETTINGS["tiny"]
+    na = len(driving.ACTIONS)
+    demos = driving.demonstrations(jax.random.PRNGKey(3), driving.TestbedConfig(),
+                                   s["num_sequences"], s["num_frames"],
+                                   policy=np.full(na, 1.0 / na))
+    rec = make_recordings(demos.y, demos.mask, columns=driving.COORDS, lane=demos.lane,
+                          front=demos.front, action=demos.action if with_action else None,
+                          label=demos.behaviour)
+    return save_recordings(path, rec)
+
+
+@pytest.fixture(scope="module")
+def data_run(tmp_path_factory):
+    """One tiny run with a rewards file; keeps the fit so other tests can skip refitting."""
+    tmp = tmp_path_factory.mktemp("pipeline_data")
+    data = _recording(tmp / "session.npz")
+    real, fitted = pipeline.fit_states, {}
+
+    def keep(*args, **kwargs):
+        fitted["states"] = real(*args, **kwargs)
+        return fitted["states"]
+
+    persistent_probe = tmp / "probe"
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setattr(pipeline, "fit_states", keep)
+    try:
+        # First pass without --rewards only to learn the state names; it stops with the error
+        # asking for a rewards file (the names state<k> are not the testbed's).
+        with pytest.raises(ValueError, match="--rewards"):
+            pipeline.main(["--data", str(data), "--scale", "tiny", "--out-dir",
+                           str(persistent_probe)])
+    finally:
+        monkeypatch.undo()
+    labels = json.loads((persistent_probe / "pipeline_labels.json").read_text())["labels"]
+    rewards = tmp / "rewards.json"
+    rewards.write_text(json.dumps({"behaviours": {
+        name: {"clear": [0.0, -0.1, -0.5], "front": [-0.2, 0.3, 1.0]}
+        for name in labels.values()}}))
+    out = tmp / "out"
+    monkeypatch = pytest.MonkeyPatch()
+    monkeypatch.setattr(pipeline, "fit_states", lambda *a, **k: fitted["states"])
+    try:
+        pipeline.main(["--data", str(data), "--rewards", str(rewards), "--scale", "tiny",
+                       "--out-dir", str(out)])
+    finally:
+        monkeypatch.undo()
+    return {"data": data, "out": out, "tmp": tmp, "fitted": fitted["states"], "labels": labels}
+
+
+@pytest.fixture
+def refit_free(monkeypatch, data_run):
+    monkeypatch.setattr(pipeline, "fit_states", lambda *a, **k: data_run["fitted"])
+    return data_run
+
+
+def test_report_lists_skipped_truth_stages(data_run):
+    report = json.loads((data_run["out"] / "pipeline_data.json").read_text())
+    assert SKIPPED <= {entry["stage"] for entry in report["skipped"]}
+    assert all(entry["reason"] for entry in report["skipped"])
+    assert "hamming" not in report and "V_f_true" not in report
+    assert report["num_lanes"] == driving.TestbedConfig().num_lanes or report["num_lanes"] >= 1
+    assert report["num_actions"] == len(driving.ACTIONS)
+    assert report["decoded_epochs"] > 0 and report["num_transitions"] > 0
+    assert (data_run["out"] / "segmentation_data.png").exists()
+
+
+def test_pomdp_file_round_trips_to_the_reported_sizes(data_run):
+    report = json.loads((data_run["out"] / "pipeline_data.json").read_text())
+    pomdp, _ = from_cassandra((data_run["out"] / "pipeline_data.pomdp").read_text())
+    sizes = report["pomdp"]
+    assert (pomdp.num_states, pomdp.num_actions, pomdp.num_obs) == (
+        sizes["num_states"], sizes["num_actions"], sizes["num_obs"])
+    assert sizes["num_states"] == report["learned_num_states"] * report["num_lanes"] * 2
+
+
+def test_plan_and_certificate_are_ordered(data_run):
+    report = json.loads((data_run["out"] / "pipeline_data.json").read_text())
+    assert report["V_f_learned_model"] <= report["V_learned_model_upper"] + 1e-9
+    assert report["robust_V_f_lower"] <= report["robust_V_f_upper"] + 1e-9
+    assert report["robust_V_f_lower"] <= report["optimistic_V_star_upper"] + 1e-9
+
+
+def test_testbed_names_use_the_testbed_rewards(refit_free, tmp_path):
+    labels = tmp_path / "labels.json"
+    names = driving.BEHAVIOURS
+    labels.write_text(json.dumps({"labels": {
+        k: names[i % len(names)] for i, k in enumerate(refit_free["labels"])}}))
+    report = pipeline.run_data(refit_free["data"], scale="tiny", labels_path=labels,
+                               out_dir=tmp_path / "out")
+    assert report["reward_source"].startswith("testbed")
+    assert set(report["labels"]) <= set(names)
+    assert not (tmp_path / "out" / "pipeline_labels.json").exists()
+
+
+def test_missing_action_column_is_a_clear_error(tmp_path):
+    data = _recording(tmp_path / "no_action.csv", with_action=False)
+    with pytest.raises(ValueError, match=r"missing: \['action'\]"):
+        pipeline.main(["--data", str(data), "--scale", "tiny", "--out-dir", str(tmp_path)])
+
+
+def test_labels_naming_an_unknown_state_is_the_existing_error(refit_free, tmp_path):
+    labels = tmp_path / "labels.json"
+    labels.write_text(json.dumps({"labels": {"9999": "straight"}}))
+    with pytest.raises(ValueError, match="learned state 9999 is not one of the persistent"):
+        pipeline.main(["--data", str(refit_free["data"]), "--labels", str(labels),
+                       "--scale", "tiny", "--out-dir", str(tmp_path)])
