@@ -37,7 +37,7 @@ def data_run(tmp_path_factory):
         fitted["states"] = real(*args, **kwargs)
         return fitted["states"]
 
-    persistent_probe = tmp / "probe"
+    probe = tmp / "probe"
     monkeypatch = pytest.MonkeyPatch()
     monkeypatch.setattr(pipeline, "fit_states", keep)
     try:
@@ -45,10 +45,10 @@ def data_run(tmp_path_factory):
         # asking for a rewards file (the names state<k> are not the testbed's).
         with pytest.raises(ValueError, match="--rewards"):
             pipeline.main(["--data", str(data), "--scale", "tiny", "--out-dir",
-                           str(persistent_probe)])
+                           str(probe)])
     finally:
         monkeypatch.undo()
-    labels = json.loads((persistent_probe / "pipeline_labels.json").read_text())["labels"]
+    labels = json.loads((probe / "pipeline_labels.json").read_text())["labels"]
     rewards = tmp / "rewards.json"
     rewards.write_text(json.dumps({"behaviours": {
         name: {"clear": [0.0, -0.1, -0.5], "front": [-0.2, 0.3, 1.0]}
@@ -75,7 +75,7 @@ def test_report_lists_skipped_truth_stages(data_run):
     assert SKIPPED <= {entry["stage"] for entry in report["skipped"]}
     assert all(entry["reason"] for entry in report["skipped"])
     assert "hamming" not in report and "V_f_true" not in report
-    assert report["num_lanes"] == driving.TestbedConfig().num_lanes or report["num_lanes"] >= 1
+    assert 1 <= report["num_lanes"] <= driving.TestbedConfig().num_lanes  # max lane + 1
     assert report["num_actions"] == len(driving.ACTIONS)
     assert report["decoded_epochs"] > 0 and report["num_transitions"] > 0
     assert (data_run["out"] / "segmentation_data.png").exists()
@@ -121,3 +121,8 @@ def test_labels_naming_an_unknown_state_is_the_existing_error(refit_free, tmp_pa
     with pytest.raises(ValueError, match="learned state 9999 is not one of the persistent"):
         pipeline.main(["--data", str(refit_free["data"]), "--labels", str(labels),
                        "--scale", "tiny", "--out-dir", str(tmp_path)])
+
+
+def test_data_options_need_data(tmp_path):
+    with pytest.raises(SystemExit, match="--rewards needs --data"):
+        pipeline.main(["--rewards", str(tmp_path / "r.json"), "--scale", "tiny"])
