@@ -1,6 +1,6 @@
 """Run every experiment and write figures/<name>.png + figures/<name>.json (`make reproduce`).
 
-    python -m experiments.reproduce                 # default scale (about 20 minutes on 2 cores)
+    python -m experiments.reproduce                 # default scale (about 18 minutes on 2 cores)
     python -m experiments.reproduce --paper-scale   # the paper's full sizes
     python -m experiments.reproduce --only theorem_bounds --force
 
