@@ -55,7 +55,7 @@ def one_state_prior(fam, data):
     """The sweep's own one-state prior, checked against :func:`reference_prior`."""
     prior1 = fam.prior(data, 1)
     loc, c, dof, scale = reference_prior(fam.config)
-    got = prior1.kappa if fam.gaussian else prior1.col_precision
+    got = prior1.kappa if fam.config.emission == "gaussian" else prior1.col_precision
     np.testing.assert_allclose(np.ravel(prior1.loc), [loc])
     np.testing.assert_allclose(np.ravel(got), [c])
     np.testing.assert_allclose(np.ravel(prior1.dof), [dof])
