@@ -219,6 +219,19 @@ def learned_gaussians(fit, bp_config, y, mask, segmentation, persistent):
     return state_gaussians(y, mask, segmentation, persistent)
 
 
+def observation_stage(key, fit, bp_config, y, mask, segmentation, persistent, mc_samples):
+    """The ML rule's confusion matrix over the persistent states, with simultaneous intervals.
+
+    Returns (the states' Gaussians, E `[K, K]`, its lower and upper bounds), float64.
+    """
+    from inference.observation import observation_matrix
+
+    params = learned_gaussians(fit, bp_config, y, mask, segmentation, persistent)
+    obs = observation_matrix(key, params.mean, params.cov, mc_samples, simultaneous="matrix")
+    return params, *(np.asarray(a, np.float64) for a in (obs.probs, obs.simultaneous_lower,
+                                                          obs.simultaneous_upper))
+
+
 def pac_stage(counts, horizon: int, reward_max: float):
     """PAC report and planning model from transition counts `[A, S, S]`.
 
@@ -244,7 +257,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     import jax
 
     from inference import pac, planning, robust
-    from inference.observation import MISSING, observation_matrix
+    from inference.observation import MISSING
     from inference.segmentation import decode_epochs, label_states, normalised_hamming
     from models import driving
     from models.pomdp import POMDP, product_observation, relabel_product_states
@@ -286,12 +299,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                                                                 & (dwell < config.epoch_frames))]})
     one_to_one = K == nb and len(set(labels.tolist())) == nb
 
-    params = learned_gaussians(fit, bp_config, y, demos.mask, segmentation, persistent)
-    obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
-                             simultaneous="matrix")
-    E_D = np.asarray(obs.probs, np.float64)
-    E_D_lo = np.asarray(obs.simultaneous_lower, np.float64)
-    E_D_hi = np.asarray(obs.simultaneous_upper, np.float64)
+    params, E_D, E_D_lo, E_D_hi = observation_stage(keys["obs"], fit, bp_config, y, demos.mask,
+                                                    segmentation, persistent, s["mc_samples"])
     C = measured_confusion(keys["truth"], params, standardiser, nb, s["truth_samples"], config)
     _stage("observation function", t0)
 
@@ -652,7 +661,7 @@ def run_data_pipeline(data_path: Path, *, scale: str = "default", seed: int = 0,
     import jax
 
     from inference import pac, planning, robust
-    from inference.observation import MISSING, observation_matrix
+    from inference.observation import MISSING
     from inference.segmentation import decode_epochs
     from models import driving
     from models.pomdp import POMDP, product_observation, to_cassandra
@@ -713,12 +722,8 @@ def run_data_pipeline(data_path: Path, *, scale: str = "default", seed: int = 0,
                          f'({{"behaviours": {{"<name>": {{"clear": [r per action], '
                          f'"front": [r per action]}}}}}})')
 
-    params = learned_gaussians(fit, bp_config, y, rec.mask, segmentation, persistent)
-    obs = observation_matrix(keys["obs"], params.mean, params.cov, s["mc_samples"],
-                             simultaneous="matrix")
-    E_D = np.asarray(obs.probs, np.float64)
-    E_D_lo = np.asarray(obs.simultaneous_lower, np.float64)
-    E_D_hi = np.asarray(obs.simultaneous_upper, np.float64)
+    params, E_D, E_D_lo, E_D_hi = observation_stage(keys["obs"], fit, bp_config, y, rec.mask,
+                                                    segmentation, persistent, s["mc_samples"])
     _stage("observation function", t0)
 
     frames, emask, lane, front, action, valid = epochs_of(rec, F, y)
