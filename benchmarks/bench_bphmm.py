@@ -42,10 +42,17 @@ emissions, feature weights and IBP mass always run):
   ``--jax-cache`` names one), so only the first seed of each configuration pays for compiling;
   each run has a process of its own (see :func:`mixing`).
 
-Usage: python benchmarks/bench_bphmm.py [--mode speed|mixing|all]
+``--mode scale``: seconds per sweep and peak memory as the data grow, each size in a process of
+its own (so the peak resident memory, `ru_maxrss`, is that size's): the paper's 4 x 14000
+frames, N = 128 sequences x 2000 frames and 4 x 100000 frames (4 x 10^5), D = 9, L = 20, six
+behaviours. Also prints the size of the sampler's likelihood cache, ``[T, N, L]`` floats, and
+seconds per sweep per 10^5 frames, which is flat when time is linear in N x T.
+
+Usage: python benchmarks/bench_bphmm.py [--mode speed|mixing|scale|all]
   speed:  [--frames 14000] [--sweeps 5] [--max-sweeps 200] [--check-every 5]
   mixing: [--mix-frames 1500] [--warmup 100] [--samples 100] [--chains 4] [--seeds 3]
           [--trace-sweeps N] [--features 20] [--json PATH] [--jax-cache DIR]
+  scale:  [--scale-sizes 4x14000,128x2000,4x100000]
   both:   [--emission gaussian|ar|both]
 """
 
@@ -72,6 +79,7 @@ def six_state_data(emission, num_seq=4, num_frames=14000, dim=9, seg_mean=300, s
     means = rng.normal(0.0, 1.0, (6, dim)) * 2.0
     coefs = np.array([0.2, -0.3, 0.5, 0.0, -0.5, 0.3])
     usage = [np.arange(6), np.array([0, 1, 2, 3]), np.array([0, 2, 4, 5]), np.array([1, 3, 4, 5])]
+    usage = [usage[i % len(usage)] for i in range(num_seq)]
     z = np.zeros((num_seq, num_frames), int)
     y = np.zeros((num_seq, num_frames, dim))
     for i in range(num_seq):
@@ -365,15 +373,63 @@ def mixing(args):
     return rows
 
 
+def scale_run(emission, num_seq, num_frames, num_sweeps=5):
+    """One size, in this process: dict of seconds per sweep, compile seconds, peak RSS (MB)."""
+    import resource
+
+    y, mask, _ = six_state_data(emission, num_seq=num_seq, num_frames=num_frames)
+    config = BPHMMConfig(num_features=20, emission=emission, ar_bias=emission == "ar")
+    state, sweep, t_init, t_compile = compiled_kernel(config, y, mask, jax.random.PRNGKey(0))
+    times = []
+    for _ in range(num_sweeps):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(sweep(state, y, mask))
+        times.append(time.perf_counter() - t0)
+    per_sweep = float(np.median(times))
+    frames = num_seq * num_frames
+    return {"emission": emission, "N": num_seq, "T": num_frames, "frames": frames,
+            "seconds_per_sweep": per_sweep, "seconds_per_1e5_frames": per_sweep * 1e5 / frames,
+            "compile_seconds": t_init + t_compile,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "cache_mb": frames * config.num_features * y.dtype.itemsize / 2**20}
+
+
+def scale(args):
+    """Every size in a fresh process (clean peak memory), one table."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    rows = []
+    for emission in args.emissions:
+        for size in args.scale_sizes.split(","):
+            n, t = (int(v) for v in size.lower().split("x"))
+            code = ("import json; from benchmarks.bench_bphmm import scale_run; "
+                    f"print('ROW', json.dumps(scale_run({emission!r}, {n}, {t})))")
+            out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True,
+                                 text=True, check=True)
+            rows.append(json.loads(out.stdout.split("ROW", 1)[1]))
+            r = rows[-1]
+            print(f"[{emission}] N={n:4d} T={t:6d} ({r['frames']:7d} frames): "
+                  f"{r['seconds_per_sweep']:.3f} s/sweep, {r['seconds_per_1e5_frames']:.3f} s "
+                  f"per 1e5 frames, peak RSS {r['peak_rss_mb']:.0f} MB (likelihood cache "
+                  f"{r['cache_mb']:.0f} MB), compile {r['compile_seconds']:.0f} s", flush=True)
+    return rows
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mode", choices=["speed", "mixing", "all"], default="all")
+    parser.add_argument("--mode", choices=["speed", "mixing", "scale", "all"], default="all")
     parser.add_argument("--emission", choices=["gaussian", "ar", "both"], default="both")
     speed = parser.add_argument_group("speed mode")
     speed.add_argument("--frames", type=int, default=14000)
     speed.add_argument("--sweeps", type=int, default=5, help="sweeps timed at least")
     speed.add_argument("--max-sweeps", type=int, default=200)
     speed.add_argument("--check-every", type=int, default=5)
+    parser.add_argument("--scale-sizes", default="4x14000,128x2000,4x100000",
+                        help="scale mode: comma-separated NxT sizes")
     mix = parser.add_argument_group("mixing mode")
     mix.add_argument("--mix-frames", type=int, default=1500, help="frames per sequence")
     mix.add_argument("--warmup", type=int, default=100)
@@ -394,6 +450,8 @@ def main(argv=None):
             bench(emission, args.frames, args.sweeps, args.max_sweeps, args.check_every)
     if args.mode in ("mixing", "all"):
         mixing(args)
+    if args.mode in ("scale", "all"):
+        scale(args)
 
 
 if __name__ == "__main__":
