@@ -12,13 +12,11 @@ import pytest
 from inference.planning import (
     belief_update,
     enumerate_policies,
-    evaluate_controller,
     evaluate_graph,
     evaluate_policies,
     evaluate_policy,
     evaluate_policy_bruteforce,
     exact_alpha_sets,
-    fast_informed_bound,
     num_policies,
     optimal_policy,
     optimal_value,
@@ -182,24 +180,6 @@ def test_pruning_never_changes_the_value(x64):
             np.testing.assert_allclose(surfaces["pointwise"][k], surfaces["none"][k], atol=1e-10)
         assert surfaces["lp_sizes"][-1] <= surfaces["pointwise_sizes"][-1]
         assert surfaces["none_sizes"][-1] == 2 * 8**2  # A * |Gamma_2|^O, no pruning
-
-
-@pytest.mark.parametrize("convention", ["observe_first", "act_first"])
-def test_point_based_bounds_bracket_exact(convention, x64):
-    rng = np.random.default_rng(6)
-    problems = [(tiger(), 4, 0.95), (random_pomdp(rng, 5, 3, 3, True), 4, 0.9)]
-    for m, H, discount in problems:
-        exact = optimal_value(m, H, discount, convention=convention)
-        plan = optimal_policy(m, H, "point_based", discount=discount, convention=convention,
-                              num_beliefs=64, key=jax.random.PRNGKey(1))
-        tol = 1e-9 * max(1.0, abs(exact))
-        assert plan.value <= exact + tol <= plan.upper + 2 * tol, (plan.value, exact, plan.upper)
-        assert plan.upper <= plan.info["fast_informed_bound"] + tol
-        assert fast_informed_bound(m, H, discount=discount, convention=convention) >= exact - tol
-        # the lower bound is the exact value of the returned (achievable) policy
-        v = float(evaluate_policy(m, plan.tree, discount=discount, convention=convention))
-        assert abs(v - plan.value) < 1e-9 * max(1.0, abs(v))
-        assert abs(evaluate_controller(m, plan.policy, discount=discount) - plan.value) < 1e-9
 
 
 def test_point_based_key_fixes_the_plan(x64):

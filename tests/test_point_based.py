@@ -6,7 +6,15 @@ import jax
 import numpy as np
 import pytest
 
-from inference.planning import evaluate_graph, optimal_policy, optimal_value, random_perturbation
+from inference.planning import (
+    evaluate_controller,
+    evaluate_graph,
+    evaluate_policy,
+    fast_informed_bound,
+    optimal_policy,
+    optimal_value,
+    random_perturbation,
+)
 from inference.planning.point_based import DEDUP_TOL, reachable_states
 from models import driving
 from models.pomdp import POMDP
@@ -59,16 +67,24 @@ def test_belief_set_holds_reachable_corners_without_duplicates(H, x64):
 
 @pytest.mark.parametrize("convention", ["observe_first", "act_first"])
 def test_search_bounds_bracket_the_exact_optimum(convention, x64):
-    """lower <= exact optimum (alpha-vector DP) <= upper, on Tiger and random instances."""
+    """lower <= exact optimum (alpha-vector DP) <= upper <= fast informed bound, on Tiger and
+    random instances; the lower bound is the exact value of the returned plan (as a tree, a
+    controller and a policy graph)."""
     rng = np.random.default_rng(12)
     problems = [(tiger(), 5, 1.0), (tiger(), 4, 0.95)]
     problems += [(random_pomdp(rng, 4, 3, 2, i % 2 == 1), 4, 0.9 + 0.05 * i) for i in range(3)]
+    problems += [(random_pomdp(np.random.default_rng(6), 5, 3, 3, True), 4, 0.9)]
     for m, H, discount in problems:
         exact = optimal_value(m, H, discount, convention=convention)
         plan = optimal_policy(m, H, "point_based", discount=discount, convention=convention,
                               num_beliefs=16, key=jax.random.PRNGKey(3))
         tol = 1e-9 * max(1.0, abs(exact))
         assert plan.value <= exact + tol <= plan.upper + 2 * tol, (plan.value, exact, plan.upper)
+        assert plan.upper <= plan.info["fast_informed_bound"] + tol
+        assert fast_informed_bound(m, H, discount=discount, convention=convention) >= exact - tol
+        v = float(evaluate_policy(m, plan.tree, discount=discount, convention=convention))
+        assert abs(v - plan.value) < 1e-9 * max(1.0, abs(v))
+        assert abs(evaluate_controller(m, plan.policy, discount=discount) - plan.value) < 1e-9
         assert abs(evaluate_graph(m, plan.policy, discount=discount) - plan.value) < 1e-9
 
 
