@@ -199,7 +199,15 @@ def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
 
 
 def _draw_log_lik(fam, params, active, y, mask):
-    """[N, T, L] frame log-likelihoods of one draw, -inf at inactive features."""
+    """[N, T, L] frame log-likelihoods of one draw, -inf at inactive features.
+
+    With sequence offsets (``config.sequence_effects = c``) the recordings are new
+    demonstrators, whose offsets are unknown: each frame's offset is integrated out on its own
+    (cov_k (1 + 1 / c)), which ignores that one demonstrator's frames share an offset.
+    """
+    c = fam.config.sequence_effects
+    if c is not None:
+        params = params._replace(cov=params.cov * (1.0 + 1.0 / c))
     ll = fam.log_likelihood(params, y, mask)
     return jnp.where(active[None, None], ll, -jnp.inf)
 
@@ -361,7 +369,9 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
     scored = usable & (jnp.arange(num_frames) >= skip_frames)[None]
     if score_mask is not None:
         scored = scored & jnp.asarray(np.asarray(score_mask, bool).reshape(mask.shape))
-    names = ("features", "transition_weights") + emission_sites(cfg)
+    # The training sequences' own offsets are part of each draw (sequence_effects).
+    offsets = ("emission_offsets",) if cfg.sequence_effects is not None else ()
+    names = ("features", "transition_weights") + emission_sites(cfg) + offsets
     chains, per_chain = result.samples["features"].shape[:2]
     flat = [jnp.asarray(result.samples[n].reshape((-1,) + result.samples[n].shape[2:]))
             for n in names]
@@ -369,10 +379,12 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
     @jax.jit
     def all_draws(flat):
         def one(args):
-            f, eta, *params = args
+            f, eta, *params = [jnp.asarray(a) for a in args]
             f = f.astype(bool)
-            ll = _draw_log_lik(fam, fam.params_cls(*[jnp.asarray(a, y.dtype) for a in params]),
-                               jnp.ones(f.shape[-1], bool), y, mask)
+            emission = fam.params_cls(*[a.astype(y.dtype) for a in params[:2]])
+            if offsets:
+                emission = sw.OffsetParams(emission, params[2].astype(y.dtype))
+            ll = fam.state_log_likelihood(emission, y, mask)
             ll = jnp.where(f[:, None, :], ll, -jnp.inf)
             init, trans = sw.transition_probs(f, eta.astype(y.dtype))
             c = hmm.frame_log_marginals(jnp.log(init), jnp.log(trans), ll, usable)

@@ -121,7 +121,7 @@ class BPHMMGibbs(MCMCKernel):
             features=values["features"].astype(bool),
             feature_weights=values["feature_weights"],
             transition_weights=values["transition_weights"],
-            emission=fam.params_cls(*[values[s] for s in self._param_sites]),
+            emission=self._emission(values),
             states=values["states"].astype(jnp.int32),
             ibp_mass=self._hyper(values, "ibp_mass", dtype),
             transition_concentration=self._hyper(values, "transition_concentration", dtype),
@@ -129,13 +129,23 @@ class BPHMMGibbs(MCMCKernel):
             log_lik=None, log_marginal=None)
         return sw.refresh(gs, data, fam)
 
+    def _emission(self, values):
+        params = self._family.params_cls(*[values[s] for s in self._param_sites])
+        if self.config.sequence_effects is None:
+            return params
+        return sw.OffsetParams(params, values["emission_offsets"])
+
     def _to_values(self, gs, template):
         values = dict(template)
         values["features"] = gs.features.astype(template["features"].dtype)
         values["feature_weights"] = gs.feature_weights
         values["transition_weights"] = gs.transition_weights
         values["states"] = gs.states.astype(self.config.state_dtype)
-        for name, value in zip(self._param_sites, gs.emission):
+        emission = gs.emission
+        if isinstance(emission, sw.OffsetParams):
+            values["emission_offsets"] = emission.offsets
+            emission = emission.params
+        for name, value in zip(self._param_sites, emission):
             values[name] = value
         for name in _HYPERS:
             if name in template:
@@ -245,6 +255,8 @@ class BPHMMGibbs(MCMCKernel):
             theta = fam.sample(key_theta, fam.posterior(fam.prior(data, num_feat), stats))
             for name, value in zip(self._param_sites, theta):
                 values[name] = value
+            if cfg.sequence_effects is not None:  # every sequence at the shared means
+                values["emission_offsets"] = jnp.zeros_like(values["emission_offsets"])
             values["features"] = jnp.broadcast_to(
                 (jnp.arange(num_feat) < n_init).astype(values["features"].dtype),
                 (num_seq, num_feat))

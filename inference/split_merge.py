@@ -76,8 +76,10 @@ def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp
     trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
     m = jnp.sum(f[:, jnp.stack([ka, kb])], 0)
     feat = jnp.sum(feature_log_marginal(m, num_seq, ibp_mass, num_feat))
-    stats = _first_two(fam.stats(data.y, data.mask, _pair_code(z, ka, kb), 3))
-    emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, stats)))
+    stats, log_norm = fam.state_stats(data.y, data.mask, _pair_code(z, ka, kb), 3)
+    emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, _first_two(stats))))
+    if log_norm is not None:  # sequence offsets integrated out
+        emis = emis + jnp.sum(log_norm[:2])
     return trans + feat + emis
 
 

@@ -47,6 +47,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from inference import hmm
 from models import emissions as em
+from models.emissions import gaussian as gauss
 from models.bphmm import BPHMMConfig, extent_mask
 
 __all__ = [
@@ -85,13 +86,21 @@ class GibbsState(NamedTuple):
     features: Bool[Array, "N L"]  # f
     feature_weights: Float[Array, " L"]  # omega
     transition_weights: Float[Array, "N L L"]  # eta
-    emission: Any  # GaussianParams or ARParams, leading axis L
+    emission: Any  # GaussianParams or ARParams, leading axis L (OffsetParams with offsets)
     states: Int[Array, "N T"]  # z
     ibp_mass: Float[Array, ""]
     transition_concentration: Float[Array, ""]  # gamma
     stickiness: Float[Array, ""]  # kappa
     log_lik: Float[Array, "T N L"]  # emission log-likelihood at `emission` (0 if unusable)
     log_marginal: Float[Array, " N"]  # forward-algorithm log p(y_i | f_i, eta_i, theta)
+
+
+class OffsetParams(NamedTuple):
+    """Gaussian emission parameters with sequence offsets (``config.sequence_effects``):
+    sequence i's mean of feature k is ``params.mean[k] + offsets[i, k]``."""
+
+    params: Any  # GaussianParams, leading axis L
+    offsets: Float[Array, "N L D"]
 
 
 class SweepInfo(NamedTuple):
@@ -138,6 +147,35 @@ class EmissionFamily:
         dtype = data.y.dtype
         prior = self.config.emission_prior(data.y.shape[-1], dtype, data.y, data.mask)
         return em.broadcast_prior(prior, num)
+
+    # With sequence offsets (config.sequence_effects = c; Gaussian only, models.emissions.
+    # gaussian explains the algebra) the states' parameters see the frames through statistics
+    # with the offsets integrated out; without, these are the family's own paths.
+
+    def state_stats(self, y, mask, z, num):
+        """(statistics of each state's (shared) parameters, [num] log normaliser or None)."""
+        c = self.config.sequence_effects
+        if c is None:
+            return self.family.stats(y, mask, z, num), None
+        return gauss.offset_stats(gauss.sequence_stats(y, mask, z, num), c)
+
+    def state_log_likelihood(self, emission, y, mask):
+        """[N, T, L] frame log-likelihoods under `emission` (params or OffsetParams)."""
+        if isinstance(emission, OffsetParams):
+            return gauss.offset_log_likelihood(emission.params, emission.offsets, y, mask)
+        return self.family.log_likelihood(emission, y, mask)
+
+    def draw_emission(self, key, prior, data, z, num):
+        """Every state's parameters (and offsets) from their conditional given z."""
+        c = self.config.sequence_effects
+        stats, _ = self.state_stats(data.y, data.mask, z, num)
+        if c is None:
+            return self.family.sample(key, self.family.posterior(prior, stats))
+        # Split, not fold_in(key, 1): that is the key sample() draws the means with.
+        key, key_offsets = jax.random.split(key)
+        params = self.family.sample(key, self.family.posterior(prior, stats))
+        seq = gauss.sequence_stats(data.y, data.mask, z, num)
+        return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c))
 
 
 def make_data(family: EmissionFamily, y, mask) -> SweepData:
@@ -321,19 +359,30 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf)).astype(jnp.int32)
     k = jnp.where(possible, k, 0)
 
+    # With sequence offsets the move proposes sequence i's own mean m = mean_k + offset_ik
+    # (with cov_k), whose prior is the NIW with kappa c kappa / (kappa + c); on acceptance
+    # mean_k is drawn from its conditional given m, which cancels from the ratio.
+    offsets = params.offsets if isinstance(params, OffsetParams) else None
+    shared = params.params if offsets is not None else params
+    c = config.sequence_effects
+    prior_i = prior1 if offsets is None else gauss.sequence_prior(prior1, c)
     y_i, mask_i = data.y[i][None], data.mask[i][None]
     # Statistics of sequence i's window only: the other sequences would add zeros, N times over.
     window = _window(k_win, i, data, config.birth_window)[i][None]
     stats = fam.stats(y_i, window, jnp.zeros_like(mask_i, jnp.int32), 1)
     stats = jax.tree.map(lambda a: a * config.birth_sharpness, stats)
-    post = fam.posterior(prior1, stats)
+    post = fam.posterior(prior_i, stats)
     rho = config.birth_prior_weight
     from_prior = jax.random.uniform(k_mix, dtype=dtype) < rho
-    proposal = type(post)(*[jnp.where(from_prior, a, b) for a, b in zip(prior1, post)])
+    proposal = type(post)(*[jnp.where(from_prior, a, b) for a, b in zip(prior_i, post)])
+    if offsets is not None:
+        k_theta, k_mean = jax.random.split(k_theta)
     theta_new = fam.sample(k_theta, proposal)
-    theta_old = fam.params_cls(*[p[k][None] for p in params])
+    theta_old = fam.params_cls(*[p[k][None] for p in shared])
+    if offsets is not None:
+        theta_old = theta_old._replace(mean=theta_old.mean + offsets[i, k][None])
     theta = fam.params_cls(*[jnp.where(birth, a, b) for a, b in zip(theta_new, theta_old)])
-    log_prior = fam.log_prob(theta, prior1)[0]
+    log_prior = fam.log_prob(theta, prior_i)[0]
     log_q = jnp.logaddexp(jnp.log(rho) + log_prior,
                           jnp.log1p(-rho) + fam.log_prob(theta, post)[0])
 
@@ -351,8 +400,20 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     log_ratio = marg_new - cur[i] + jnp.where(birth, log_birth, log_death)
     log_u = jnp.log(jax.random.uniform(k_acc, dtype=dtype))
     accept = possible & (log_u < log_ratio)  # NaN ratio -> reject
-    params = fam.params_cls(*[
-        p.at[k].set(jnp.where(accept & birth, n[0], p[k])) for p, n in zip(params, theta_new)])
+    born = theta_new
+    if offsets is not None:
+        mean_k = gauss.mean_given_sequence_mean(k_mean,
+                                                jax.tree.map(lambda a: a[0], prior1),
+                                                theta_new.mean[0], theta_new.cov[0], c)
+        born = theta_new._replace(mean=mean_k[None])
+    shared = fam.params_cls(*[
+        p.at[k].set(jnp.where(accept & birth, n[0], p[k])) for p, n in zip(shared, born)])
+    if offsets is not None:
+        offsets = offsets.at[i, k].set(jnp.where(accept & birth, theta_new.mean[0] - born.mean[0],
+                                                 offsets[i, k]))
+        params = OffsetParams(shared, offsets)
+    else:
+        params = shared
     f = f.at[i].set(jnp.where(accept, f_i_new, f[i]))
     cur = cur.at[i].set(jnp.where(accept, marg_new, cur[i]))
     ll_t = ll_t.at[:, i].set(jnp.where(accept, ll_i_new, ll_i))
@@ -518,7 +579,7 @@ def ibp_mass_posterior(omega, prior):
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters."""
-    ll_t = jnp.swapaxes(fam.log_likelihood(state.emission, data.y, data.mask), 0, 1)
+    ll_t = jnp.swapaxes(fam.state_log_likelihood(state.emission, data.y, data.mask), 0, 1)
     return state._replace(log_lik=ll_t, log_marginal=marginal(
         state.features, state.transition_weights, ll_t))
 
@@ -564,9 +625,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_draws, [shape_g, shape_s, shape_a, shape_b,
                   jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
     eta = eta_from_log_gammas(f, log_g, log_s)
-    post = fam.posterior(fam.prior(data, num_feat), fam.stats(data.y, data.mask, z,
-                                                                    num_feat))
-    params = fam.sample(k_theta, post)
+    params = fam.draw_emission(k_theta, fam.prior(data, num_feat), data, z, num_feat)
     omega = omega_from_log_gammas(log_x, log_y)
     if config.resample_ibp_mass:
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)

@@ -13,6 +13,10 @@ Finite truncated beta process with ``L = config.num_features`` candidate feature
     z^i_t ~ pi^i_{z_{t-1}},  pi^i_j = eta^i_j * f_i / sum_k eta^i_jk f_ik    "states" [N, T]
     y^i_t ~ N(mean_z, cov_z)  or  N(coef_z x_t, cov_z)           "obs"                [N, T, D]
 
+optionally (``config.sequence_effects = c``, Gaussian) with sequence offsets of the means,
+``offset_ik ~ N(0, cov_k / c)`` ("emission_offsets" [N, L, D]) and ``y^i_t ~ N(mean_z +
+offset_iz, cov_z)``,
+
 with optional Gamma hyperpriors on ``ibp_mass``, ``transition_concentration`` and
 ``stickiness`` (sites of the same names). The normalised rows ``pi^i_j`` are the paper's
 ``Dir([gamma, ..., gamma + kappa, ...] (x) f_i)``.
@@ -86,6 +90,15 @@ class BPHMMConfig:
       prior_kappa, prior_dof, prior_cov_scale: NIW/MNIW prior on the emissions
         (``models.emissions.default_niw/default_mniw``; ``prior_dof=None`` means D + 2,
         E[cov] = prior_cov_scale * C). prior_col_precision: MNIW column precision.
+      sequence_effects: None (default) or a concentration c > 0, Gaussian emissions only:
+        each sequence has its own mean of every feature, ``mean_k + offset_ik`` with
+        ``offset_ik ~ N(0, cov_k / c)`` (site "emission_offsets" [N, L, D]), so a behaviour
+        that every demonstrator shows at a personal posture stays one feature. c is the ratio
+        of the within-state to the between-sequence variance: small c lets sequences differ
+        much. The sampler integrates the offsets out wherever it integrates the emissions
+        out (models/emissions/gaussian.py gives the algebra). New recordings are decoded
+        with the offset integrated out frame by frame (cov_k (1 + 1 / c)), the law of a new
+        demonstrator.
       prior_coef_from: VAR only: the prior mean M of every state's coefficients, "zero"
         (Fox et al. 2014, who fit 10 Hz motion capture), "data" (the least-squares VAR fit of
         all frames pooled) or "auto" (default, "zero"). For smooth high-rate data, whose
@@ -144,6 +157,7 @@ class BPHMMConfig:
     prior_cov_from: str = "auto"
     prior_coef_from: str = "auto"
     prior_col_precision: float = 10.0
+    sequence_effects: float | None = None
     moves: tuple = ("features", "births", "split_merge", "hyper")
     init_num_features: int | None = None
     num_birth_proposals: int = 1
@@ -182,6 +196,13 @@ class BPHMMConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 fail(name, "must be a finite number > 0")
+        c = self.sequence_effects
+        if c is not None:
+            if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c)
+                                           and c > 0):
+                fail("sequence_effects", "must be None or a finite number > 0")
+            if self.emission != "gaussian":
+                fail("sequence_effects", "is implemented for emission='gaussian' only")
         if self.ibp_concentration != 1.0:
             fail("ibp_concentration", "must be 1.0: the sampler implements the one-parameter "
                  "beta process (c = 1), as Fox et al. 2014 do")
@@ -417,8 +438,17 @@ def _masked_mvn(resid, chol_frames, usable):
     return jnp.sum(jnp.where(usable, lp, 0.0), axis=-1)
 
 
+def _frame_means(mean, states):
+    """mean[L, D] or per sequence [N, L, D], states[N, T] -> [N, T, D]."""
+    if mean.ndim == 2:
+        return mean[states]
+    return jnp.take_along_axis(mean, states[..., None], axis=1)
+
+
 class GaussianEmissions(dist.Distribution):
-    """``y_t ~ N(mean_{z_t}, cov_{z_t})`` at observed frames; event ``[T, D]``, batch ``[N]``."""
+    """``y_t ~ N(mean_{z_t}, cov_{z_t})`` at observed frames; event ``[T, D]``, batch ``[N]``.
+
+    ``mean`` is ``[L, D]`` or, with sequence offsets, ``[N, L, D]`` (sequence i's own means)."""
 
     arg_constraints = {}
     support = constraints.independent(constraints.real, 2)
@@ -438,12 +468,13 @@ class GaussianEmissions(dist.Distribution):
         chol = _gather_chol(self.state_cov, self.states)
         eps = jax.random.normal(key, self.states.shape + self.state_mean.shape[-1:],
                                 self.state_mean.dtype)
-        return self.state_mean[self.states] + jnp.einsum("ntij,ntj->nti", chol, eps)
+        return _frame_means(self.state_mean, self.states) + jnp.einsum("ntij,ntj->nti", chol,
+                                                                        eps)
 
     def log_prob(self, value):
         """Log density of ``value`` (numpyro's Distribution API)."""
         y = jnp.where(self.mask[..., None], value, 0.0)  # NaN at masked frames never leaks
-        resid = y - self.state_mean[self.states]
+        resid = y - _frame_means(self.state_mean, self.states)
         return _masked_mvn(resid, _gather_chol(self.state_cov, self.states), self.mask)
 
 
@@ -562,6 +593,13 @@ def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
             "emission_mean",
             dist.MultivariateNormal(jnp.broadcast_to(prior.loc, (num_features, dim)),
                                     covariance_matrix=cov_site / prior.kappa).to_event(1))
+        if config.sequence_effects is not None:
+            offsets = numpyro.sample(
+                "emission_offsets",
+                dist.MultivariateNormal(
+                    jnp.zeros((num_sequences, num_features, dim), dtype),
+                    covariance_matrix=cov_site / config.sequence_effects).to_event(2))
+            mean = mean + offsets  # [N, L, D]: sequence i's own means
     else:
         col_cov = jnp.linalg.inv(prior.col_precision)
         coef = numpyro.sample(

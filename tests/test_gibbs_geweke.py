@@ -61,7 +61,7 @@ def geweke_mask(masked):
     return jnp.asarray(mask)
 
 
-def run_geweke(config, num_iter, num_prior, seed, masked=False):
+def run_geweke(config, num_iter, num_prior, seed, masked=False, statistics=test_statistics):
     mask = geweke_mask(masked)
     sizes = dict(num_sequences=N, num_frames=T, dim=D)
     key_prior, key_init, key_chain = jax.random.split(jax.random.PRNGKey(seed), 3)
@@ -69,7 +69,7 @@ def run_geweke(config, num_iter, num_prior, seed, masked=False):
                                                            **sizes)
     valid = np.asarray(jnp.all(jnp.any(prior["features"] > 0, -1), -1))
     latents = [k for k in prior if k != "obs"]
-    prior_stats = np.asarray(jax.vmap(test_statistics)(
+    prior_stats = np.asarray(jax.vmap(statistics)(
         {k: prior[k] for k in latents}, prior["obs"]))[valid]
 
     kernel = BPHMMGibbs(config)
@@ -90,7 +90,7 @@ def run_geweke(config, num_iter, num_prior, seed, masked=False):
             state = kernel.sample(state, (y, mask), {})
             y = draw_y(key, state.z)
             state = kernel.with_data(state, y, mask)
-            return (state, y), test_statistics(state.z, y)
+            return (state, y), statistics(state.z, y)
 
         return jax.lax.scan(step, (state, y), keys)[1]
 

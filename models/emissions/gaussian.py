@@ -73,9 +73,12 @@ class GaussianParams(NamedTuple):
 class GaussianStats(NamedTuple):
     """Sufficient statistics of the frames assigned to each state."""
 
-    count: Array  # [K]
+    count: Array  # [K] (the weight of the mean term)
     sum_y: Array  # [K, D]
     sum_yy: Array  # [K, D, D]
+    # [K] frames behind the covariance where they differ from `count` (sequence offsets
+    # integrated out, :func:`offset_stats`); None: `count`.
+    dof_count: Array | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,10 +165,10 @@ def _stats(y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
 def _posterior(prior: NIW, stats: GaussianStats) -> NIW:
     n = stats.count
     kappa_n = prior.kappa + n
-    dof_n = prior.dof + n
+    dof_n = prior.dof + (n if stats.dof_count is None else stats.dof_count)
     # Written as prior + correction so zero statistics return the prior exactly.
     loc_n = prior.loc + (stats.sum_y - n[..., None] * prior.loc) / kappa_n[..., None]
-    ybar = stats.sum_y / jnp.maximum(n, 1)[..., None]
+    ybar = stats.sum_y / jnp.where(n > 0, n, 1)[..., None]  # weights may be < 1
     scatter = stats.sum_yy - outer(stats.sum_y, ybar)  # sum (y - ybar)(y - ybar)^T
     diff = ybar - prior.loc
     shrink = (prior.kappa * n / kappa_n)[..., None, None]
@@ -215,6 +218,84 @@ def _log_marginal(prior: NIW, post: NIW) -> Array:
 def _point(post: NIW) -> GaussianParams:
     d = post.loc.shape[-1]
     return GaussianParams(post.loc, post.scale / (post.dof + d + 1)[..., None, None])
+
+
+# --------------------------------------------------------------------------------------------
+# Sequence offsets (random effects): sequence i's mean of state k is mean_k + offset_ik with
+# offset_ik ~ N(0, cov_k / c). Integrating the offset out of sequence i's n frames of state k,
+#   prod_t N(y_t; mean_k + offset, cov_k) N(offset; 0, cov_k / c) d offset
+#     = (c / (n + c))^{D/2} (2 pi)^{-nD/2} |cov_k|^{-n/2}
+#       exp(-tr(cov_k^{-1} [S_w + w (ybar - mean_k)(ybar - mean_k)^T]) / 2),
+# w = n c / (n + c) and S_w the within-sequence scatter: the plain likelihood with the mean
+# term's weight shrunk from n to w (Gaussian algebra: the frames' covariance is
+# (I + J / c) (x) cov_k). The NIW prior stays conjugate, with kappa updated by the summed w and
+# the dof by the summed n (:func:`offset_stats`).
+
+
+@partial(jax.jit, static_argnames=("num_states",))
+def sequence_stats(y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
+    """Per-sequence statistics ``[N, K, ...]`` of each state's observed frames."""
+    y = jnp.where(mask[..., None], y, 0)
+    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * mask[..., None]  # [N, T, K]
+    return GaussianStats(jnp.sum(w, axis=1), jnp.einsum("ntk,ntd->nkd", w, y, precision=HIGHEST),
+                         jnp.einsum("ntk,ntd,nte->nkde", w, y, y, precision=HIGHEST))
+
+
+@jax.jit
+def offset_stats(seq: GaussianStats, concentration) -> tuple[GaussianStats, Array]:
+    """Per-sequence statistics ``[N, K, ...]`` -> (pooled statistics of (mean_k, cov_k) with
+    the offsets integrated out, ``[K]`` log normaliser ``(D/2) sum_i log(c / (n_ik + c))``)."""
+    d = seq.sum_y.shape[-1]
+    keep = concentration / (seq.count + concentration)  # [N, K], 1 where n = 0
+    stats = GaussianStats(
+        jnp.sum(seq.count * keep, 0), jnp.sum(keep[..., None] * seq.sum_y, 0),
+        jnp.sum(seq.sum_yy - outer(seq.sum_y, seq.sum_y)
+                / (seq.count + concentration)[..., None, None], 0),
+        jnp.sum(seq.count, 0))
+    return stats, 0.5 * d * jnp.sum(jnp.log(keep), 0)
+
+
+def sequence_prior(prior: NIW, concentration) -> NIW:
+    """The NIW law of one sequence's mean ``mean_k + offset_ik`` (with cov_k): kappa becomes
+    ``kappa c / (kappa + c)``."""
+    return prior._replace(kappa=prior.kappa * concentration / (prior.kappa + concentration))
+
+
+@jax.jit
+def offset_draw(key: Array, params: GaussianParams, seq: GaussianStats, concentration) -> Array:
+    """``[N, K, D]`` offsets from their conditional given (mean_k, cov_k) and the frames:
+    ``N((sum_y - n mean_k) / (n + c), cov_k / (n + c))``."""
+    prec = seq.count + concentration  # [N, K]
+    loc = (seq.sum_y - seq.count[..., None] * params.mean) / prec[..., None]
+    eps = jax.random.normal(key, loc.shape, loc.dtype)
+    chol = jnp.linalg.cholesky(params.cov)  # [K, D, D]
+    return loc + jnp.einsum("kij,nkj->nki", chol, eps, precision=HIGHEST) / jnp.sqrt(
+        prec)[..., None]
+
+
+def mean_given_sequence_mean(key: Array, prior: NIW, seq_mean: Array, cov: Array,
+                             concentration) -> Array:
+    """A draw of mean_k given one sequence's mean ``m = mean_k + offset`` and cov_k (the
+    only sequence that uses the state): ``N((kappa loc + c m) / (kappa + c), cov_k /
+    (kappa + c))``."""
+    kappa = prior.kappa
+    loc = (kappa * prior.loc + concentration * seq_mean) / (kappa + concentration)
+    eps = jax.random.normal(key, loc.shape, loc.dtype)
+    return loc + jnp.einsum("...ij,...j->...i", jnp.linalg.cholesky(cov), eps,
+                            precision=HIGHEST) / jnp.sqrt(kappa + concentration)
+
+
+def offset_log_likelihood(params: GaussianParams, offsets: Array, y: Array,
+                          mask: Array) -> Array:
+    """`[N, T, K]` frame log-likelihoods with sequence offsets `[N, K, D]` (0 where masked)."""
+    y = jnp.where(mask[..., None], y, 0)
+
+    def one_state(p):
+        mean, cov, off = p  # [D], [D, D], [N, D]
+        return mvn_logpdf_resid(y - mean - off[:, None, :], cov)
+
+    ll = lax.map(one_state, (params.mean, params.cov, jnp.swapaxes(offsets, 0, 1)))
+    return jnp.where(mask[..., None], jnp.moveaxis(ll, 0, -1), 0)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,182 @@
+"""Sequence offsets of the Gaussian means (``BPHMMConfig.sequence_effects``).
+
+Exact checks of the algebra (offsets integrated out: a stacked multivariate normal; the
+collapsed marginal by Chib's identity; the offsets' conditional by Gaussian conditioning), then
+Geweke's joint test of the whole sweep with offsets on.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from inference import sweep as sw
+from models import emissions as em
+from models.bphmm import BPHMMConfig
+from models.emissions import gaussian as gauss
+from tests.test_gibbs_geweke import STAT_NAMES, check, geweke_config, geweke_zscores, \
+    run_geweke, test_statistics
+
+C = 0.7  # the concentration: offsets have covariance cov_k / C
+
+
+def _problem(seed=0, num_seq=3, num_frames=6, dim=2, num_states=2):
+    rng = np.random.default_rng(seed)
+    y = rng.normal(size=(num_seq, num_frames, dim))
+    mask = rng.random((num_seq, num_frames)) > 0.2
+    z = rng.integers(0, num_states, (num_seq, num_frames))
+    return jnp.asarray(y), jnp.asarray(mask), jnp.asarray(z, jnp.int32)
+
+
+def _random_spd(rng, dim):
+    a = rng.normal(size=(dim, dim))
+    return a @ a.T + dim * np.eye(dim)
+
+
+def _log_lik_offsets_out(y, mask, z, mean, cov, k):
+    """log prod_i int prod_{t: z = k} N(y_t; mean + o, cov) N(o; 0, cov / C) do, by stacking
+    each sequence's frames of state k into one multivariate normal."""
+    total = 0.0
+    for i in range(y.shape[0]):
+        frames = np.asarray(y[i])[np.asarray(mask[i]) & (np.asarray(z[i]) == k)]
+        n = len(frames)
+        if n == 0:
+            continue
+        big = np.kron(np.eye(n) + np.ones((n, n)) / C, cov)
+        total += sps.multivariate_normal(np.tile(mean, n), big).logpdf(frames.reshape(-1))
+    return total
+
+
+def test_integrated_likelihood_is_the_stacked_normal(x64):
+    y, mask, z = _problem()
+    rng = np.random.default_rng(1)
+    mean, cov = rng.normal(size=2), _random_spd(rng, 2)
+    stats, log_norm = gauss.offset_stats(gauss.sequence_stats(y, mask, z, 2), C)
+    for k in range(2):
+        # The shrunk statistics in the plain Gaussian likelihood, plus the normaliser.
+        n, w = float(stats.dof_count[k]), float(stats.count[k])
+        ybar = np.asarray(stats.sum_y[k]) / w
+        scatter = np.asarray(stats.sum_yy[k]) - w * np.outer(ybar, ybar)
+        inv = np.linalg.inv(cov)
+        quad = np.trace(inv @ (scatter + w * np.outer(ybar - mean, ybar - mean)))
+        ours = (-0.5 * n * 2 * np.log(2 * np.pi) - 0.5 * n * np.linalg.slogdet(cov)[1]
+                - 0.5 * quad + float(log_norm[k]))
+        np.testing.assert_allclose(ours, _log_lik_offsets_out(y, mask, z, mean, cov, k),
+                                   rtol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_collapsed_marginal_by_chib(seed, x64):
+    """log p(y | z) = log p(y | theta) + log p(theta) - log p(theta | y) at any theta, with
+    p(y | theta) the stacked normal (offsets integrated out) and the posterior from the
+    sweep's statistics."""
+    y, mask, z = _problem(seed)
+    config = BPHMMConfig(num_features=2, sequence_effects=C, prior_cov_from="fixed",
+                         prior_dof=5.0, prior_kappa=0.3)
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, y, mask)
+    prior = fam.prior(data, 2)
+    stats, log_norm = fam.state_stats(data.y, data.mask, z, 2)
+    post = fam.posterior(prior, stats)
+    collapsed = np.asarray(fam.log_marginal(prior, post) + log_norm)
+    rng = np.random.default_rng(seed + 10)
+    for k in range(2):
+        for _ in range(3):  # any theta gives the same number
+            mean, cov = rng.normal(size=2), _random_spd(rng, 2)
+            theta = em.GaussianParams(jnp.asarray(mean)[None], jnp.asarray(cov)[None])
+            one = jax.tree.map(lambda a: a[k:k + 1], (prior, post))
+            chib = (_log_lik_offsets_out(y, mask, z, mean, cov, k)
+                    + float(fam.log_prob(theta, one[0])[0]) - float(fam.log_prob(theta, one[1])[0]))
+            np.testing.assert_allclose(collapsed[k], chib, rtol=1e-10)
+
+
+def test_without_offsets_the_statistics_are_the_familys():
+    y, mask, z = _problem()
+    fam = sw.EmissionFamily(BPHMMConfig(num_features=2))
+    stats, log_norm = fam.state_stats(y, mask, z, 2)
+    assert log_norm is None and stats.dof_count is None
+    np.testing.assert_array_equal(stats.count, em.gaussian_stats(y, mask, z, 2).count)
+
+
+def test_offset_draws_match_gaussian_conditioning():
+    """offset_draw against the conditional of the offset given one sequence's frames, from
+    the joint covariance of (offset, frames) by the Schur complement."""
+    y, mask, z = _problem(2, num_seq=2, num_frames=5)
+    rng = np.random.default_rng(3)
+    params = em.GaussianParams(jnp.asarray(rng.normal(size=(2, 2))),
+                               jnp.asarray(np.stack([_random_spd(rng, 2) for _ in range(2)])))
+    seq = gauss.sequence_stats(y, mask, z, 2)
+    num = 20000
+    draws = np.asarray(jax.vmap(lambda key: gauss.offset_draw(key, params, seq, C))(
+        jax.random.split(jax.random.PRNGKey(0), num)))  # [num, N, K, D]
+    for i in range(2):
+        for k in range(2):
+            cov = np.asarray(params.cov[k])
+            frames = np.asarray(y[i])[np.asarray(mask[i]) & (np.asarray(z[i]) == k)]
+            n = len(frames)
+            prior = cov / C
+            if n == 0:
+                loc, post = np.zeros(2), prior
+            else:
+                cross = np.tile(prior, (1, n))  # Cov(offset, frames)
+                big = np.kron(np.eye(n), cov) + np.kron(np.ones((n, n)), prior)
+                resid = (frames - np.asarray(params.mean[k])).reshape(-1)
+                loc = cross @ np.linalg.solve(big, resid)
+                post = prior - cross @ np.linalg.solve(big, cross.T)
+            x = draws[:, i, k]
+            se = np.sqrt(np.diag(post) / num)
+            assert np.all(np.abs(x.mean(0) - loc) < 4.5 * se), (i, k, x.mean(0), loc)
+            # Variances: SE of a sample variance is ~ var sqrt(2 / num).
+            np.testing.assert_allclose(np.var(x, 0), np.diag(post),
+                                       rtol=4.5 * np.sqrt(2 / num))
+
+
+def test_birth_conditional_is_the_priors_factorisation(x64):
+    """N(mean; loc, cov / kappa) N(m; mean, cov / c) = NIW'(m) N(mean; conditional), the
+    identity behind the birth move's proposal of a sequence's own mean m."""
+    rng = np.random.default_rng(4)
+    kappa, loc, cov = 0.3, rng.normal(size=2), _random_spd(rng, 2)
+    prior = em.NIW(jnp.asarray(loc), jnp.asarray(kappa), jnp.asarray(5.0), jnp.asarray(cov))
+    seq_prior = gauss.sequence_prior(prior, C)
+    for _ in range(3):
+        mean, m = rng.normal(size=2), rng.normal(size=2)
+        lhs = (sps.multivariate_normal(loc, cov / kappa).logpdf(mean)
+               + sps.multivariate_normal(mean, cov / C).logpdf(m))
+        cond_loc = (kappa * loc + C * m) / (kappa + C)
+        rhs = (sps.multivariate_normal(loc, cov / float(seq_prior.kappa)).logpdf(m)
+               + sps.multivariate_normal(cond_loc, cov / (kappa + C)).logpdf(mean))
+        np.testing.assert_allclose(lhs, rhs, rtol=1e-10)
+    draws = np.asarray(jax.vmap(lambda key: gauss.mean_given_sequence_mean(
+        key, prior, jnp.asarray(m), jnp.asarray(cov), C))(
+        jax.random.split(jax.random.PRNGKey(1), 20000)))
+    se = np.sqrt(np.diag(cov) / (kappa + C) / 20000)
+    assert np.all(np.abs(draws.mean(0) - cond_loc) < 4.5 * se)
+
+
+def test_config_refuses_bad_sequence_effects():
+    with pytest.raises(ValueError, match="sequence_effects"):
+        BPHMMConfig(sequence_effects=0.0)
+    with pytest.raises(ValueError, match="sequence_effects"):
+        BPHMMConfig(sequence_effects=True)
+    with pytest.raises(ValueError, match="gaussian"):
+        BPHMMConfig(emission="ar", sequence_effects=1.0)
+
+
+def _offset_statistics(values, y):
+    off = values["emission_offsets"]
+    return jnp.concatenate([test_statistics(values, y),
+                            jnp.stack([jnp.mean(off), jnp.mean(jnp.abs(off))])])
+
+
+def test_geweke_with_sequence_offsets():
+    """Every move on, masks, offsets of the means: the sweep leaves the joint invariant."""
+    config = geweke_config().replace(sequence_effects=2.0)
+    prior_stats, chain_stats = run_geweke(config, num_iter=4000, num_prior=4000, seed=3,
+                                          masked=True, statistics=_offset_statistics)
+    assert np.isfinite(chain_stats).all()
+    names = STAT_NAMES + ("offset_mean", "offset_abs")
+    z = geweke_zscores(prior_stats, chain_stats)
+    bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.5}
+    assert not bad, f"Geweke z-scores beyond 4.5: {bad}"
+    check(z[:len(STAT_NAMES)], 4.5)
