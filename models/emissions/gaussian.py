@@ -375,7 +375,8 @@ def niw_posterior(prior: NIW, stats: GaussianStats) -> NIW:
     scatter about ``ybar``. Zero statistics return the prior.
     """
     prior = validate_niw(prior, "prior")
-    stats = GaussianStats(*[jnp.asarray(s, prior.loc.dtype) for s in stats])
+    stats = GaussianStats(*[None if s is None else jnp.asarray(s, prior.loc.dtype)
+                            for s in stats])
     d = prior.loc.shape[-1]
     if stats.sum_y.shape[-1] != d or stats.sum_yy.shape[-2:] != (d, d):
         raise ValueError(f"stats do not match the prior's D = {d}: sum_y {stats.sum_y.shape}, "
