@@ -55,6 +55,7 @@ from inference import hmm
 from inference import sweep as sw
 from inference.segmentation import match_labels
 from models.bphmm import BPHMMConfig, emission_sites
+from models.emissions import gaussian as gauss
 from models.validation import check_int
 
 __all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
@@ -190,6 +191,12 @@ def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
         active.append(on)
         label_map.append(match_labels(z, point_labels, mask, num_feat))
     emission = tuple(site(name) for name in emission_sites(cfg))
+    if cfg.sequence_effects is not None:
+        # A new recording is a new demonstrator, whose offsets are unknown: each frame's
+        # offset is integrated out on its own (cov_k (1 + 1 / c)), which ignores that one
+        # demonstrator's frames share their offset.
+        c = hyper("sequence_effects")
+        emission = (emission[0], emission[1] * (1.0 + 1.0 / c)[:, None, None, None])
     return PredictiveDraws(emission, np.stack(log_init), np.stack(log_trans), np.stack(active),
                            np.stack(label_map), int(np.flatnonzero(picked == point)[0]))
 
@@ -199,15 +206,7 @@ def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
 
 
 def _draw_log_lik(fam, params, active, y, mask):
-    """[N, T, L] frame log-likelihoods of one draw, -inf at inactive features.
-
-    With sequence offsets (``config.sequence_effects = c``) the recordings are new
-    demonstrators, whose offsets are unknown: each frame's offset is integrated out on its own
-    (cov_k (1 + 1 / c)), which ignores that one demonstrator's frames share an offset.
-    """
-    c = fam.config.sequence_effects
-    if c is not None:
-        params = params._replace(cov=params.cov * (1.0 + 1.0 / c))
+    """[N, T, L] frame log-likelihoods of one draw, -inf at inactive features."""
     ll = fam.log_likelihood(params, y, mask)
     return jnp.where(active[None, None], ll, -jnp.inf)
 
@@ -383,8 +382,9 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
             f = f.astype(bool)
             emission = fam.params_cls(*[a.astype(y.dtype) for a in params[:2]])
             if offsets:
-                emission = sw.OffsetParams(emission, params[2].astype(y.dtype))
-            ll = fam.state_log_likelihood(emission, y, mask)
+                ll = gauss.offset_log_likelihood(emission, params[2].astype(y.dtype), y, mask)
+            else:
+                ll = fam.log_likelihood(emission, y, mask)
             ll = jnp.where(f[:, None, :], ll, -jnp.inf)
             init, trans = sw.transition_probs(f, eta.astype(y.dtype))
             c = hmm.frame_log_marginals(jnp.log(init), jnp.log(trans), ll, usable)

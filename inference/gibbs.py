@@ -133,7 +133,9 @@ class BPHMMGibbs(MCMCKernel):
         params = self._family.params_cls(*[values[s] for s in self._param_sites])
         if self.config.sequence_effects is None:
             return params
-        return sw.OffsetParams(params, values["emission_offsets"])
+        dtype = params[0].dtype
+        return sw.OffsetParams(params, values["emission_offsets"],
+                               self._hyper(values, "sequence_effects", dtype))
 
     def _to_values(self, gs, template):
         values = dict(template)
@@ -144,6 +146,8 @@ class BPHMMGibbs(MCMCKernel):
         emission = gs.emission
         if isinstance(emission, sw.OffsetParams):
             values["emission_offsets"] = emission.offsets
+            if "sequence_effects" in template:
+                values["sequence_effects"] = emission.concentration
             emission = emission.params
         for name, value in zip(self._param_sites, emission):
             values[name] = value
@@ -224,7 +228,7 @@ class BPHMMGibbs(MCMCKernel):
         values["feature_weights"] = sw.clip_unit(values["feature_weights"])
         values["transition_weights"] = jnp.maximum(values["transition_weights"],
                                                    jnp.finfo(dtype).tiny)
-        for name in _HYPERS:  # start at the config's values, never at a prior draw
+        for name in _HYPERS + ("sequence_effects",):  # the config's values, not prior draws
             if name in values:
                 values[name] = jnp.asarray(getattr(cfg, name), dtype)
         if init_params is None:
@@ -277,7 +281,8 @@ class BPHMMGibbs(MCMCKernel):
             z = jnp.asarray(init_params["states"]).astype(jnp.int32)
         gs = gs._replace(states=z)
         zero = jnp.zeros((), jnp.int32)
-        return self._finish(gs, sw.empty_info(dtype), values, data, rng_key, zero)
+        num_hypers = 2 if cfg.sequence_effects is None else 3
+        return self._finish(gs, sw.empty_info(dtype, num_hypers), values, data, rng_key, zero)
 
     def sample(self, state, model_args, model_kwargs):
         """One sweep of every move (numpyro's MCMCKernel API)."""
@@ -373,6 +378,7 @@ class BPHMMResult:
                 "transition_weights": ["sequence", "from_feature", "to_feature"],
                 "emission_cov": ["feature", "dim", "dim_"], "emission_mean": ["feature", "dim"],
                 "ar_coef": ["feature", "dim", "lag_dim"], "y": ["sequence"],
+                "emission_offsets": ["sequence", "feature", "dim"],
                 "hyper_accept_rate": ["hyperparameter"]}
         st = self.stats
         sample_stats = {"lp": st["log_joint"], "obs_log_lik": st["obs_log_lik"],
@@ -394,7 +400,8 @@ class BPHMMResult:
         return az.from_dict(
             posterior=posterior, sample_stats=sample_stats,
             log_likelihood={"y": log_lik},
-            coords={"hyperparameter": ["stickiness", "transition_concentration"]},
+            coords={"hyperparameter": ["stickiness", "transition_concentration",
+                                       "sequence_effects"][:st["hyper_accept_rate"].shape[-1]]},
             dims={k: v for k, v in dims.items()
                   if k in posterior or k in ("y", "hyper_accept_rate")})
 

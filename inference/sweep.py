@@ -36,6 +36,7 @@ best active state of every frame has scaled likelihood 1 and nothing underflows 
 
 from __future__ import annotations
 
+import copy
 from typing import Any, NamedTuple
 
 import jax
@@ -101,6 +102,7 @@ class OffsetParams(NamedTuple):
 
     params: Any  # GaussianParams, leading axis L
     offsets: Float[Array, "N L D"]
+    concentration: Float[Array, ""]  # c: offsets ~ N(0, cov_k / c)
 
 
 class SweepInfo(NamedTuple):
@@ -115,12 +117,15 @@ class SweepInfo(NamedTuple):
     split_accepts: Any
     merge_tries: Any
     merge_accepts: Any
-    hyper_accept_rate: Any  # [2] (stickiness, transition_concentration), mean over MH steps
+    # [2] (stickiness, transition_concentration), mean over MH steps; [3] with sequence offsets
+    # (then also sequence_effects)
+    hyper_accept_rate: Any
 
 
-def empty_info(dtype) -> SweepInfo:
+def empty_info(dtype, num_hypers: int = 2) -> SweepInfo:
     zero = jnp.zeros((), jnp.int32)
-    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, jnp.zeros(2, dtype))
+    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero,
+                     jnp.zeros(num_hypers, dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -136,6 +141,13 @@ class EmissionFamily:
     def __init__(self, config: BPHMMConfig):
         self.config = config
         self.family = config.emission_family()
+        self.concentration = config.sequence_effects  # None: no sequence offsets
+
+    def with_concentration(self, concentration) -> EmissionFamily:
+        """This family at another value of the offsets' concentration (a sweep's current c)."""
+        bound = copy.copy(self)
+        bound.concentration = concentration
+        return bound
 
     def __getattr__(self, name):
         if name == "family":  # not set yet (e.g. while unpickling): no recursion
@@ -154,7 +166,7 @@ class EmissionFamily:
 
     def state_stats(self, y, mask, z, num):
         """(statistics of each state's (shared) parameters, [num] log normaliser or None)."""
-        c = self.config.sequence_effects
+        c = self.concentration
         if c is None:
             return self.family.stats(y, mask, z, num), None
         return gauss.offset_stats(gauss.sequence_stats(y, mask, z, num), c)
@@ -167,7 +179,7 @@ class EmissionFamily:
 
     def draw_emission(self, key, prior, data, z, num):
         """Every state's parameters (and offsets) from their conditional given z."""
-        c = self.config.sequence_effects
+        c = self.concentration
         stats, _ = self.state_stats(data.y, data.mask, z, num)
         if c is None:
             return self.family.sample(key, self.family.posterior(prior, stats))
@@ -175,7 +187,8 @@ class EmissionFamily:
         key, key_offsets = jax.random.split(key)
         params = self.family.sample(key, self.family.posterior(prior, stats))
         seq = gauss.sequence_stats(data.y, data.mask, z, num)
-        return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c))
+        return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c),
+                            jnp.asarray(c, params.mean.dtype))
 
 
 def make_data(family: EmissionFamily, y, mask) -> SweepData:
@@ -364,7 +377,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     # mean_k is drawn from its conditional given m, which cancels from the ratio.
     offsets = params.offsets if isinstance(params, OffsetParams) else None
     shared = params.params if offsets is not None else params
-    c = config.sequence_effects
+    c = fam.concentration
     prior_i = prior1 if offsets is None else gauss.sequence_prior(prior1, c)
     y_i, mask_i = data.y[i][None], data.mask[i][None]
     # Statistics of sequence i's window only: the other sequences would add zeros, N times over.
@@ -411,7 +424,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     if offsets is not None:
         offsets = offsets.at[i, k].set(jnp.where(accept & birth, theta_new.mean[0] - born.mean[0],
                                                  offsets[i, k]))
-        params = OffsetParams(shared, offsets)
+        params = params._replace(params=shared, offsets=offsets)
     else:
         params = shared
     f = f.at[i].set(jnp.where(accept, f_i_new, f[i]))
@@ -494,6 +507,28 @@ def update_hyper(key, counts, f, gamma, kappa, config):
     keys = jax.random.split(key, config.num_hyper_steps)
     (gamma, kappa), acc = lax.scan(body, (gamma, kappa), keys)
     return gamma, kappa, jnp.mean(acc, 0)
+
+
+def update_concentration(key, c, data, z, fam, config):
+    """Step 5 (with sequence offsets): ``num_hyper_steps`` MH steps on the offsets'
+    concentration c, target ``p(c | F, z, y)``: its Gamma prior times every feature's marginal
+    likelihood with the means, covariances and offsets integrated out (so, as for the
+    transition hyperparameters, the unused offsets' prior draws do not pin it). Returns
+    (c, acceptance rate)."""
+    num = config.num_features
+    seq = gauss.sequence_stats(data.y, data.mask, z, num)
+    prior = fam.prior(data, num)
+
+    def log_lik(x):
+        stats, log_norm = gauss.offset_stats(seq, x)
+        return jnp.sum(fam.log_marginal(prior, fam.posterior(prior, stats)) + log_norm)
+
+    def body(c, key):
+        return mh_log_scale(key, c, log_lik, config.sequence_effects_prior,
+                            config.hyper_step_size)
+
+    c, acc = lax.scan(body, c, jax.random.split(key, config.num_hyper_steps))
+    return c, jnp.mean(acc.astype(c.dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,7 +631,10 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     f, cur, ll_t = state.features, state.log_marginal, state.log_lik
     eta, omega, params = state.transition_weights, state.feature_weights, state.emission
     gamma, kappa, mass = state.transition_concentration, state.stickiness, state.ibp_mass
-    info = empty_info(dtype)
+    offsets = isinstance(params, OffsetParams)
+    if offsets:  # every move sees the current concentration of the offsets
+        fam = fam.with_concentration(params.concentration)
+    info = empty_info(dtype, 3 if offsets else 2)
 
     if "features" in moves:
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t)
@@ -615,7 +653,15 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
                              merge_accepts=sm[3])
     counts = transition_counts(z, data.extent, num_feat, dtype)
     if "hyper" in moves and config.num_hyper_steps > 0:
+        if offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
+            k_hyper, k_conc = jax.random.split(k_hyper)
         gamma, kappa, rate = update_hyper(k_hyper, counts, f, gamma, kappa, config)
+        if offsets and config.resample_sequence_effects:
+            c, rate_c = update_concentration(k_conc, params.concentration, data, z, fam, config)
+            fam = fam.with_concentration(c)
+            rate = jnp.concatenate([rate, rate_c[None]])
+        elif offsets:
+            rate = jnp.concatenate([rate, jnp.zeros(1, dtype)])
         info = info._replace(hyper_accept_rate=rate)
     # Step 6: eta, omega and the unit-rate Gamma of the ibp_mass draw share one loggamma call
     # (each call site costs seconds of compile time).

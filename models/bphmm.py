@@ -98,7 +98,9 @@ class BPHMMConfig:
         much. The sampler integrates the offsets out wherever it integrates the emissions
         out (models/emissions/gaussian.py gives the algebra). New recordings are decoded
         with the offset integrated out frame by frame (cov_k (1 + 1 / c)), the law of a new
-        demonstrator.
+        demonstrator. With ``resample_sequence_effects`` (default) c is the chain's start and
+        has the Gamma hyperprior ``sequence_effects_prior`` (site "sequence_effects"); the
+        sampler updates it with the means, covariances and offsets integrated out.
       prior_coef_from: VAR only: the prior mean M of every state's coefficients, "zero"
         (Fox et al. 2014, who fit 10 Hz motion capture), "data" (the least-squares VAR fit of
         all frames pooled) or "auto" (default, "zero"). For smooth high-rate data, whose
@@ -158,6 +160,8 @@ class BPHMMConfig:
     prior_coef_from: str = "auto"
     prior_col_precision: float = 10.0
     sequence_effects: float | None = None
+    resample_sequence_effects: bool = True
+    sequence_effects_prior: tuple = (1.0, 1.0)
     moves: tuple = ("features", "births", "split_merge", "hyper")
     init_num_features: int | None = None
     num_birth_proposals: int = 1
@@ -206,7 +210,8 @@ class BPHMMConfig:
         if self.ibp_concentration != 1.0:
             fail("ibp_concentration", "must be 1.0: the sampler implements the one-parameter "
                  "beta process (c = 1), as Fox et al. 2014 do")
-        for name in ("ibp_mass_prior", "transition_concentration_prior", "stickiness_prior"):
+        for name in ("ibp_mass_prior", "transition_concentration_prior", "stickiness_prior",
+                     "sequence_effects_prior"):
             value = getattr(self, name)
             if (not isinstance(value, tuple) or len(value) != 2
                     or not all(isinstance(v, (int, float)) and v > 0 for v in value)):
@@ -594,11 +599,13 @@ def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
             dist.MultivariateNormal(jnp.broadcast_to(prior.loc, (num_features, dim)),
                                     covariance_matrix=cov_site / prior.kappa).to_event(1))
         if config.sequence_effects is not None:
+            c = _hyper("sequence_effects", config.sequence_effects,
+                       config.resample_sequence_effects, config.sequence_effects_prior)
             offsets = numpyro.sample(
                 "emission_offsets",
                 dist.MultivariateNormal(
                     jnp.zeros((num_sequences, num_features, dim), dtype),
-                    covariance_matrix=cov_site / config.sequence_effects).to_event(2))
+                    covariance_matrix=cov_site / c).to_event(2))
             mean = mean + offsets  # [N, L, D]: sequence i's own means
     else:
         col_cov = jnp.linalg.inv(prior.col_precision)

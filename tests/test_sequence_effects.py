@@ -165,17 +165,18 @@ def test_config_refuses_bad_sequence_effects():
 
 def _offset_statistics(values, y):
     off = values["emission_offsets"]
-    return jnp.concatenate([test_statistics(values, y),
-                            jnp.stack([jnp.mean(off), jnp.mean(jnp.abs(off))])])
+    return jnp.concatenate([test_statistics(values, y), jnp.stack([
+        jnp.mean(off), jnp.mean(jnp.abs(off)), jnp.log(values["sequence_effects"])])])
 
 
 def test_geweke_with_sequence_offsets():
-    """Every move on, masks, offsets of the means: the sweep leaves the joint invariant."""
-    config = geweke_config().replace(sequence_effects=2.0)
+    """Every move on, masks, offsets of the means with their concentration resampled: the
+    sweep leaves the joint invariant."""
+    config = geweke_config().replace(sequence_effects=2.0, sequence_effects_prior=(4.0, 2.0))
     prior_stats, chain_stats = run_geweke(config, num_iter=4000, num_prior=4000, seed=3,
                                           masked=True, statistics=_offset_statistics)
     assert np.isfinite(chain_stats).all()
-    names = STAT_NAMES + ("offset_mean", "offset_abs")
+    names = STAT_NAMES + ("offset_mean", "offset_abs", "log_concentration")
     z = geweke_zscores(prior_stats, chain_stats)
     bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.5}
     assert not bad, f"Geweke z-scores beyond 4.5: {bad}"
