@@ -48,8 +48,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from inference import hmm
 from models import emissions as em
-from models.emissions import gaussian as gauss
 from models.bphmm import BPHMMConfig, extent_mask
+from models.emissions import gaussian as gauss
 
 __all__ = [
     "EmissionFamily",

@@ -15,8 +15,14 @@ from inference import sweep as sw
 from models import emissions as em
 from models.bphmm import BPHMMConfig
 from models.emissions import gaussian as gauss
-from tests.test_gibbs_geweke import STAT_NAMES, check, geweke_config, geweke_zscores, \
-    run_geweke, test_statistics
+from tests.test_gibbs_geweke import (
+    STAT_NAMES,
+    check,
+    geweke_config,
+    geweke_zscores,
+    run_geweke,
+    test_statistics,
+)
 
 C = 0.7  # the concentration: offsets have covariance cov_k / C
 
@@ -85,7 +91,7 @@ def test_collapsed_marginal_by_chib(seed, x64):
         for _ in range(3):  # any theta gives the same number
             mean, cov = rng.normal(size=2), _random_spd(rng, 2)
             theta = em.GaussianParams(jnp.asarray(mean)[None], jnp.asarray(cov)[None])
-            one = jax.tree.map(lambda a: a[k:k + 1], (prior, post))
+            one = jax.tree.map(lambda a, k=k: a[k:k + 1], (prior, post))
             chib = (_log_lik_offsets_out(y, mask, z, mean, cov, k)
                     + float(fam.log_prob(theta, one[0])[0]) - float(fam.log_prob(theta, one[1])[0]))
             np.testing.assert_allclose(collapsed[k], chib, rtol=1e-10)
