@@ -162,8 +162,14 @@ def last_draw_collapsed(fit, config, y, mask) -> list:
         if prior is None:
             prior = fam.prior(data, num_feat)
         counts = sw.transition_counts(z, data.extent, num_feat, data.y.dtype)
-        post = fam.posterior(prior, fam.stats(data.y, data.mask, z, num_feat))
+        fam_c = fam
+        if "sequence_effects" in fit.samples:  # offsets integrated out at the draw's c
+            fam_c = fam.with_concentration(float(fit.samples["sequence_effects"][c, -1]))
+        stats, log_norm = fam_c.state_stats(data.y, data.mask, z, num_feat)
+        post = fam.posterior(prior, stats)
         emis = float(jnp.sum(fam.log_marginal(prior, post)))
+        if log_norm is not None:
+            emis += float(jnp.sum(log_norm))
         own = {k: float(np.asarray(fit.samples[k])[c, -1]) if k in fit.samples else v
                for k, v in fixed.items()}
         pair = []
@@ -244,6 +250,9 @@ def one_run(spec: dict) -> dict:
                        "mean_obs_log_lik": round(float(fit.stats["obs_log_lik"][c].mean()), 1),
                        "mean_log_joint": round(float(fit.stats["log_joint"][c].mean()), 1),
                        "last_collapsed_log_posterior": collapsed[c],
+                       **({"mean_sequence_effects": round(float(np.mean(
+                           fit.samples["sequence_effects"][c])), 4)}
+                          if "sequence_effects" in fit.samples else {}),
                        "active_states_counts": {int(v): int(n) for v, n in zip(*np.unique(
                            fit.stats["num_active_states"][c], return_counts=True))}})
     row = {k: v for k, v in spec.items() if k != "jax_cache"}

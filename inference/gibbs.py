@@ -387,7 +387,7 @@ class BPHMMResult:
                         "hamming_to_point": self.hamming_to_point,
                         "feature_flips": st["feature_flips"],
                         "hyper_accept_rate": st["hyper_accept_rate"]}
-        for move in ("birth", "death", "split", "merge"):
+        for move in ("birth", "death", "split", "merge", "swap"):
             tries, accepts = st[f"{move}_tries"], st[f"{move}_accepts"]
             with np.errstate(invalid="ignore", divide="ignore"):
                 sample_stats[f"{move}_accept_rate"] = np.where(tries > 0, accepts / tries, np.nan)
@@ -476,7 +476,7 @@ class BPHMMResult:
             warnings.simplefilter("ignore", RuntimeWarning)
             rhat, ess = az.rhat(view), az.ess(view, method="bulk")
         acceptance = {}
-        for move in ("birth", "death", "split", "merge"):
+        for move in ("birth", "death", "split", "merge", "swap"):
             tries = int(self.stats[f"{move}_tries"].sum())
             acceptance[move] = (float(self.stats[f"{move}_accepts"].sum() / tries) if tries
                                 else float("nan"))

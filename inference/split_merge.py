@@ -48,7 +48,7 @@ from jax.scipy.special import logsumexp
 
 from inference.sweep import feature_log_marginal, transition_counts, transition_log_marginal
 
-__all__ = ["collapsed_pair_log_target", "split_merge", "split_merge_once"]
+__all__ = ["collapsed_pair_log_target", "split_merge", "split_merge_once", "swap_once", "swaps"]
 
 
 def _tree_sum0(tree):
@@ -349,4 +349,59 @@ def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
         return (f, z), counts
 
     (f, z), counts = lax.scan(body, (f, z), jax.random.split(key, config.num_split_merge))
+    return f, z, jnp.sum(counts, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Swaps: relabel two features within one sequence
+
+
+def swap_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    """One swap try; returns (f, z, tried, accepted).
+
+    Sequence i uniformly; ``ka`` uniformly among i's features that another sequence also uses
+    (A_i & O_i), ``kb`` uniformly among the features another sequence uses (O_i), kb != ka; in
+    sequence i alone, exchange the two labels in z and in f. Same target as the split-merge
+    move. The proposal is symmetric: the swap leaves O_i alone and |A_i & O_i| unchanged, so
+    the reverse swap has the same probability, and the MH ratio is the target ratio (in which
+    sequence i's transition term cancels: its Dirichlet-multinomial does not see labels).
+    With sequence offsets a feature can stand for different behaviours in different
+    sequences (offsets absorb the difference): a chain that started so has no other move that
+    relabels one sequence's states without changing its segmentation.
+    """
+    num_seq, num_feat = f.shape
+    dtype = prior1.dof.dtype
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    k_seq, k_a, k_b, k_acc = jax.random.split(key, 4)
+    i = jax.random.randint(k_seq, (), 0, num_seq)
+    others = jnp.any(f & (jnp.arange(num_seq) != i)[:, None], axis=0)
+    first = f[i] & others
+    ka = jax.random.categorical(k_a, jnp.where(first, 0.0, -jnp.inf)).astype(z.dtype)
+    second = others & (jnp.arange(num_feat) != ka)
+    kb = jax.random.categorical(k_b, jnp.where(second, 0.0, -jnp.inf)).astype(z.dtype)
+    tried = jnp.any(first) & jnp.any(second)
+    z_i = z[i]
+    z_new = z.at[i].set(jnp.where(z_i == ka, kb, jnp.where(z_i == kb, ka, z_i)))
+    f_new = f.at[i, ka].set(f[i, kb]).at[i, kb].set(f[i, ka])
+
+    def target(fc, zc):
+        return collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
+                                         ibp_mass)
+
+    log_ratio = target(f_new, z_new) - target(f, z)
+    accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
+    return jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), tried, accept
+
+
+def swaps(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    """``config.swap_tries`` swap tries in a row; returns (f, z, counts [2] = tries,
+    accepts)."""
+
+    def body(carry, key):
+        f, z = carry
+        f, z, tried, accepted = swap_once(key, f, z, data, prior1, fam, config, gamma, kappa,
+                                          ibp_mass)
+        return (f, z), jnp.stack([tried, accepted]).astype(jnp.int32)
+
+    (f, z), counts = lax.scan(body, (f, z), jax.random.split(key, config.swap_tries(f.shape[0])))
     return f, z, jnp.sum(counts, 0)

@@ -23,6 +23,12 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
   6. ``eta | z, F``, ``theta | z``, ``omega | F`` from their conjugate conditionals, then
      ``ibp_mass | omega`` (conjugate Gamma).
 
+With sequence offsets (``config.sequence_effects``, :class:`OffsetParams`) the offsets are
+integrated out wherever the emission parameters are (steps 2 and 4, and step 5 updates their
+concentration c the same way, :func:`update_concentration`), drawn given z in step 6, and a
+birth proposes the sequence's own mean ``mean_k + offset_ik``, whose law is the NIW with kappa
+``kappa c / (kappa + c)``.
+
 Steps 4 and 5 read no transition weight, emission parameter or feature weight, so the draws of
 step 6, which replace all of them, complete them into exact Gibbs steps (the "trimming"
 argument of van Dyk and Park). Step 6 is always on: it is what makes the chain a sampler of
@@ -117,6 +123,8 @@ class SweepInfo(NamedTuple):
     split_accepts: Any
     merge_tries: Any
     merge_accepts: Any
+    swap_tries: Any
+    swap_accepts: Any
     # [2] (stickiness, transition_concentration), mean over MH steps; [3] with sequence offsets
     # (then also sequence_effects)
     hyper_accept_rate: Any
@@ -124,7 +132,7 @@ class SweepInfo(NamedTuple):
 
 def empty_info(dtype, num_hypers: int = 2) -> SweepInfo:
     zero = jnp.zeros((), jnp.int32)
-    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero,
+    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero,
                      jnp.zeros(num_hypers, dtype))
 
 
@@ -180,13 +188,14 @@ class EmissionFamily:
     def draw_emission(self, key, prior, data, z, num):
         """Every state's parameters (and offsets) from their conditional given z."""
         c = self.concentration
-        stats, _ = self.state_stats(data.y, data.mask, z, num)
         if c is None:
+            stats = self.family.stats(data.y, data.mask, z, num)
             return self.family.sample(key, self.family.posterior(prior, stats))
         # Split, not fold_in(key, 1): that is the key sample() draws the means with.
         key, key_offsets = jax.random.split(key)
-        params = self.family.sample(key, self.family.posterior(prior, stats))
         seq = gauss.sequence_stats(data.y, data.mask, z, num)
+        stats, _ = gauss.offset_stats(seq, c)
+        params = self.family.sample(key, self.family.posterior(prior, stats))
         return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c),
                             jnp.asarray(c, params.mean.dtype))
 
@@ -646,11 +655,18 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         info = info._replace(birth_tries=tries[0], death_tries=tries[1],
                              birth_accepts=accepts[0], death_accepts=accepts[1])
     z = sample_states(k_z, f, eta, ll_t, data.usable)
+    run_swaps = "swaps" in moves and config.swap_tries(f.shape[0]) > 0
+    if run_swaps:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
+        k_split, k_swap = jax.random.split(k_split)
     if "split_merge" in moves and config.num_split_merge > 0:
         f, z, sm = split_merge.split_merge(k_split, f, z, data, prior1, fam, config, gamma,
                                            kappa, mass)
         info = info._replace(split_tries=sm[0], split_accepts=sm[1], merge_tries=sm[2],
                              merge_accepts=sm[3])
+    if run_swaps:
+        f, z, sw_counts = split_merge.swaps(k_swap, f, z, data, prior1, fam, config, gamma,
+                                            kappa, mass)
+        info = info._replace(swap_tries=sw_counts[0], swap_accepts=sw_counts[1])
     counts = transition_counts(z, data.extent, num_feat, dtype)
     if "hyper" in moves and config.num_hyper_steps > 0:
         if offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses

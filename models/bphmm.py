@@ -70,7 +70,7 @@ __all__ = [
 ]
 
 _EMISSIONS = ("gaussian", "ar")
-MOVES = ("features", "births", "split_merge", "hyper")
+MOVES = ("features", "births", "split_merge", "swaps", "hyper")
 _PRIOR_COV_FROM = ("auto", "fixed", "data", "first_differences")
 
 
@@ -118,7 +118,7 @@ class BPHMMConfig:
         the prior (``y=None``) need "fixed".
     Sampler (``inference.sweep`` documents each move):
       moves: the optional moves of a sweep, any subset of ``MOVES`` = ("features", "births",
-        "split_merge", "hyper"), for ablations; FFBS and the conjugate draws always run.
+        "split_merge", "swaps", "hyper"), for ablations; FFBS and the conjugate draws always run.
       init_num_features: features switched on for every sequence at the start, each fitted
         to a random window of ``birth_window`` frames. None (default): a number drawn per
         chain, uniform on 1..max(1, num_features // 2), so chains start over-dispersed (one
@@ -132,6 +132,10 @@ class BPHMMConfig:
       birth_prior_weight: weight of the prior in the birth proposal mixture (0 < w < 1), which
         keeps the death ratio away from zero (Fox et al. 2014).
       num_split_merge: split-merge tries per sweep (Hughes et al. 2012).
+      num_swaps: tries per sweep of the swap move (two features exchange their labels in one
+        sequence, ``inference.split_merge.swap_once``); None (default): one per sequence with
+        ``sequence_effects``, where a feature can stand for different behaviours in different
+        sequences, none without.
       split_merge_launch_iters: anchored 2-means iterations that seed the split proposal.
       split_merge_anchor_window: half-width (frames) of the neighbourhood of each anchor that
         the split proposal's first plug-in emissions are fitted to.
@@ -162,13 +166,14 @@ class BPHMMConfig:
     sequence_effects: float | None = None
     resample_sequence_effects: bool = True
     sequence_effects_prior: tuple = (1.0, 1.0)
-    moves: tuple = ("features", "births", "split_merge", "hyper")
+    moves: tuple = MOVES
     init_num_features: int | None = None
     num_birth_proposals: int = 1
     birth_window: int = 200
     birth_sharpness: float = 1.0
     birth_prior_weight: float = 0.1
     num_split_merge: int = 2
+    num_swaps: int | None = None
     split_merge_launch_iters: int = 2
     split_merge_anchor_window: int = 5
     num_hyper_steps: int = 10
@@ -218,6 +223,8 @@ class BPHMMConfig:
                 fail(name, "must be a tuple (shape, rate) of two numbers > 0")
         if self.prior_dof is not None and not self.prior_dof > 0:
             fail("prior_dof", "must be None or > D + 1")
+        if self.num_swaps is not None:
+            check_int("BPHMMConfig.num_swaps", self.num_swaps, 0)
         n_init = self.init_num_features
         if n_init is not None and (isinstance(n_init, bool) or not isinstance(n_init, int)
                                    or not 1 <= n_init <= self.num_features):
@@ -225,6 +232,12 @@ class BPHMMConfig:
                  f"{self.num_features}]")
         if self.num_features > 32767:
             fail("num_features", "must be < 32768 (states are stored as int16)")
+
+    def swap_tries(self, num_sequences: int) -> int:
+        """Swap tries per sweep (``num_swaps`` resolved)."""
+        if self.num_swaps is not None:
+            return self.num_swaps
+        return num_sequences if self.sequence_effects is not None else 0
 
     def replace(self, **changes) -> BPHMMConfig:
         """A copy with some fields changed (validated again)."""

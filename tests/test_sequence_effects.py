@@ -187,3 +187,79 @@ def test_geweke_with_sequence_offsets():
     bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.5}
     assert not bad, f"Geweke z-scores beyond 4.5: {bad}"
     check(z[:len(STAT_NAMES)], 4.5)
+
+
+def shifted_demonstrations(seed=0, num_seq=4, num_frames=300, seg=30, shift_sd=1.5):
+    """Three behaviours (means 4 apart, within-state sd 0.5) shown by every sequence, each
+    sequence at a personal posture: all its means shifted by one N(0, shift_sd^2 I) draw (3
+    within-state sds, so the shifted copies of a behaviour do not overlap)."""
+    rng = np.random.default_rng(seed)
+    means = np.array([[4.0, 0.0], [-4.0, 0.0], [0.0, 4.0]])
+    z = np.zeros((num_seq, num_frames), int)
+    y = np.zeros((num_seq, num_frames, 2))
+    for i in range(num_seq):
+        order = [0, 1, 2] + list(rng.choice(3, num_frames // seg - 3))
+        rng.shuffle(order)
+        z[i] = np.repeat(order, seg)[:num_frames]
+        y[i] = means[z[i]] + shift_sd * rng.standard_normal(2) + 0.5 * rng.standard_normal(
+            (num_frames, 2))
+    return ((y - y.mean((0, 1))) / y.std((0, 1))).astype(np.float32), z
+
+
+@pytest.fixture(scope="module")
+def offset_fit():
+    from inference.gibbs import fit_bphmm
+
+    y, z = shifted_demonstrations()
+    config = BPHMMConfig(num_features=10, sequence_effects=1.0)
+    fit = fit_bphmm(jax.random.PRNGKey(0), y, None, config, num_warmup=100, num_samples=30,
+                    num_chains=2, progress_bar=False)
+    return fit, y, z
+
+
+def test_a_behaviour_at_personal_postures_stays_one_feature(offset_fit):
+    """Without offsets these data need a feature per (behaviour, sequence) (12 states, measured
+    once: 9 to 12 by chain); with them the three behaviours are three features."""
+    from inference.gibbs import normalised_hamming
+
+    fit, y, z = offset_fit
+    assert normalised_hamming(z, fit.segmentation) <= 0.02
+    assert fit.num_states == 3
+    c = fit.samples["sequence_effects"]
+    assert np.all(np.isfinite(c)) and np.all(c > 0)
+
+
+def test_offset_fit_gives_arviz_its_sites_and_scores_with_the_offsets(offset_fit):
+    fit, y, z = offset_fit
+    idata = fit.idata
+    assert idata.posterior["emission_offsets"].dims == ("chain", "draw", "sequence", "feature",
+                                                        "dim")
+    assert list(idata.sample_stats["hyper_accept_rate"].hyperparameter.values) == [
+        "stickiness", "transition_concentration", "sequence_effects"]
+    # The training blocks' log-likelihood uses each draw's offsets: the blocks sum to the
+    # sampler's forward marginal of each sequence.
+    blocks = fit.pointwise_log_likelihood(block_frames=100)
+    np.testing.assert_allclose(blocks.sum(-1), fit.stats["log_likelihood"], rtol=1e-4)
+    # A new demonstrator (offsets unknown) decodes in the training labels.
+    from inference.gibbs import normalised_hamming
+
+    y_new, z_new = shifted_demonstrations(seed=5, num_seq=2)
+    assert normalised_hamming(z_new, fit.decode(y_new).states) <= 0.05
+
+
+def test_swap_leaves_the_collapsed_posterior_invariant(x64):
+    """Exact draws of p(F, z | y) on the split-merge test's tiny problem (every (F, z)
+    enumerated), moved once by the swap move: still exact draws."""
+    from inference import split_merge as sm
+    from tests.test_moves_exact import P_FLOOR, split_merge_exact
+
+    def swap(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+        f, z, tried, accepted = sm.swap_once(key, f, z, data, prior1, fam, config, gamma,
+                                             kappa, ibp_mass)
+        return f, z, jnp.zeros_like(tried), tried, accepted  # is_split: none
+
+    num_draws = 100_000
+    p_full, p_summary, _, rates = split_merge_exact("gaussian", num_draws, seed=4, move=swap)
+    assert rates["merge_accepts"] > 0.01 * num_draws, rates  # swaps tried and accepted
+    assert p_full > P_FLOOR, (p_full, rates)
+    assert p_summary > P_FLOOR, (p_summary, rates)
