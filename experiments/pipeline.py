@@ -104,9 +104,10 @@ STAGES = (
 
 SCALE_SETTINGS = {
     # emission family (VAR order, used only by "ar"), frames per block averaged before the fit,
-    # sequences x frames, truncation, sweeps, chains (over-dispersed starts), MC draws per
-    # state, logged epochs, horizon, labelled calibration frames per behaviour (held poses)
-    # and annotated epochs.
+    # the concentration of the drivers' offsets (BPHMMConfig.sequence_effects), sequences x
+    # frames, truncation, sweeps, chains (over-dispersed starts), MC draws per state, logged
+    # epochs, horizon, labelled calibration frames per behaviour (held poses) and annotated
+    # epochs.
     #
     # Gaussian emissions on 12-frame block averages (10 Hz, the preprocessing of the published
     # BP-AR-HMM motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al. 2012), measured
@@ -128,18 +129,29 @@ SCALE_SETTINGS = {
     # (0.069).
     # Blocks of 12 also make a sweep ~12x cheaper: 1000 sweeps x 4 chains took ~170 s here,
     # 150 sweeps x 4 chains of VAR(2) on frames 500 s.
-    # At the realistic default profile (per-driver posture offsets) the fit splits behaviours
-    # by driver; the labels merge them (hamming_after_labels in the report).
-    "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, num_sequences=2,
+    # At the realistic default profile (per-driver posture offsets) that model splits each
+    # behaviour by driver (29 states, 23 persistent, Hamming 0.643, seed 0, 300 + 300 sweeps x 4
+    # chains, L = 30). So the fit has sequence offsets of the means (BPHMMConfig.
+    # sequence_effects = c, held fixed), measured with benchmarks/bphmm_blocks.py --easy at the
+    # same settings, seed 0 (rows in benchmarks/bphmm_blocks.json): c = 0.05 Hamming 0.263,
+    # c = 0.2 0.117 (each behaviour's main state holds 81-93% of its frames; the rest is the
+    # travel block of each switch and one split of phone), c = 0.5 see the JSON; c resampled
+    # settles at ~0.02 (the offsets' shape is tied to the within-state covariance, and the
+    # wheel marker barely moves within a pose while drivers differ there by ~14 mm) and then
+    # leaves features' identity across drivers weakly identified (Hamming 0.435).
+    "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                 num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
                  num_chains=2, mc_samples=20_000, truth_samples=20_000, num_epochs=3000,
                  horizon=3, num_beliefs=32, calibration_frames=2000, calibration_epochs=500),
-    "default": dict(emission="gaussian", ar_order=1, block_frames=12, num_sequences=4,
+    "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                    num_sequences=4,
                     num_frames=14000, num_features=30, num_warmup=300, num_samples=300,
                     num_chains=4, mc_samples=10**6, truth_samples=200_000, num_epochs=40_000,
                     horizon=8, num_beliefs=128, calibration_frames=5000,
                     calibration_epochs=2000),
-    "paper": dict(emission="gaussian", ar_order=1, block_frames=12, num_sequences=4,
+    "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                  num_sequences=4,
                   num_frames=14000, num_features=30, num_warmup=2000, num_samples=2000,
                   num_chains=4, mc_samples=10**6, truth_samples=10**6, num_epochs=200_000,
                   horizon=20, num_beliefs=256, calibration_frames=20000,
@@ -265,7 +277,8 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     # on the pooled fit (models.bphmm.BPHMMConfig.prior_coef_from explains the measurement).
     bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
                             ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
-                            prior_coef_from="data")
+                            prior_coef_from="data",
+                            sequence_effects=s.get("sequence_effects"))
     y_fit, mask_fit = block_average(y, mask, block)
     y_fit = np.where(mask_fit[..., None], y_fit, 0.0).astype(y_fit.dtype)
     fit = fit_bphmm(key, y_fit, mask_fit, bp_config, s["num_warmup"], s["num_samples"],
@@ -296,8 +309,11 @@ def learned_gaussians(fit, bp_config, y, mask, segmentation, persistent, *,
 
     if bp_config.emission == "gaussian" and check_block_frames(block_frames) == 1:
         learned = fit.emission_params()
+        # With sequence offsets, a new driver's frame: its offset integrated out.
+        c = bp_config.sequence_effects
+        inflate = 1.0 if c is None else 1.0 + 1.0 / c
         return GaussianParams(np.asarray(learned.mean)[persistent],
-                              np.asarray(learned.cov)[persistent])
+                              inflate * np.asarray(learned.cov)[persistent])
     return state_gaussians(y, mask, segmentation, persistent)
 
 
@@ -590,8 +606,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
 
     report = {
         "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
-        "block_frames": s["block_frames"], "true_num_states": nb, "learned_num_states": K,
-        "bphmm_num_states": K_all,
+        "block_frames": s["block_frames"], "sequence_effects": s["sequence_effects"],
+        "true_num_states": nb, "learned_num_states": K, "bphmm_num_states": K_all,
         "transient_states": {str(int(k)): {
             "mean_dwell_frames": float(dwell[k]),
             "frame_share": float(np.mean(segmentation[demos.mask] == k))}
@@ -1173,7 +1189,7 @@ def run_data_pipeline(data_path: Path, *, scale: str = "default", seed: int = 0,
     report = {
         "data": str(data_path), "scale": scale, "seed": seed, "horizon": H, "delta": DELTA,
         "reward_max": Rmax, "reward_source": reward_source, "block_frames": s["block_frames"],
-        "num_sequences": int(N), "observed_frames": int(rec.mask.sum()),
+        "sequence_effects": s["sequence_effects"], "num_sequences": int(N), "observed_frames": int(rec.mask.sum()),
         "epoch_frames": F, "num_lanes": nl, "num_lanes_source": "max lane in the data + 1",
         "num_actions": na, "num_actions_source": "max action in the data + 1",
         "learned_num_states": K, "bphmm_num_states": K_all,

@@ -98,9 +98,14 @@ class BPHMMConfig:
         much. The sampler integrates the offsets out wherever it integrates the emissions
         out (models/emissions/gaussian.py gives the algebra). New recordings are decoded
         with the offset integrated out frame by frame (cov_k (1 + 1 / c)), the law of a new
-        demonstrator. With ``resample_sequence_effects`` (default) c is the chain's start and
-        has the Gamma hyperprior ``sequence_effects_prior`` (site "sequence_effects"); the
-        sampler updates it with the means, covariances and offsets integrated out.
+        demonstrator. c is held fixed by default: it says how far a demonstrator's own
+        posture may stray, relative to the spread within a behaviour, and the data alone
+        identify it poorly (offsets as free as a small c allows let one feature stand for
+        different behaviours in different sequences; tests/test_sequence_effects.py and
+        experiments/pipeline.py give the measurements). With ``resample_sequence_effects``
+        c is the chains' start and has the Gamma hyperprior ``sequence_effects_prior`` (site
+        "sequence_effects"); the sampler updates it with the means, covariances and offsets
+        integrated out.
       prior_coef_from: VAR only: the prior mean M of every state's coefficients, "zero"
         (Fox et al. 2014, who fit 10 Hz motion capture), "data" (the least-squares VAR fit of
         all frames pooled) or "auto" (default, "zero"). For smooth high-rate data, whose
@@ -164,7 +169,7 @@ class BPHMMConfig:
     prior_coef_from: str = "auto"
     prior_col_precision: float = 10.0
     sequence_effects: float | None = None
-    resample_sequence_effects: bool = True
+    resample_sequence_effects: bool = False
     sequence_effects_prior: tuple = (1.0, 1.0)
     moves: tuple = MOVES
     init_num_features: int | None = None

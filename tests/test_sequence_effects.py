@@ -211,7 +211,13 @@ def offset_fit():
     from inference.gibbs import fit_bphmm
 
     y, z = shifted_demonstrations()
-    config = BPHMMConfig(num_features=10, sequence_effects=1.0)
+    # c held at 1 (offsets as large as the within-state spread; the data's is ~0.1). With c
+    # resampled from 1 the chains drop it to ~0.02 and keep features permuted across
+    # sequences: measured on these data, log p(F, z | y, c) of the truth peaks at 649.5
+    # (c = 0.05) and of one permutation at 645.7 (c = 0.02), so with four sequences the
+    # permuted labellings together hold much of the posterior: offsets as free as that leave
+    # the features' identity across sequences weakly identified.
+    config = BPHMMConfig(num_features=10, sequence_effects=1.0, resample_sequence_effects=False)
     fit = fit_bphmm(jax.random.PRNGKey(0), y, None, config, num_warmup=100, num_samples=30,
                     num_chains=2, progress_bar=False)
     return fit, y, z
@@ -225,8 +231,7 @@ def test_a_behaviour_at_personal_postures_stays_one_feature(offset_fit):
     fit, y, z = offset_fit
     assert normalised_hamming(z, fit.segmentation) <= 0.02
     assert fit.num_states == 3
-    c = fit.samples["sequence_effects"]
-    assert np.all(np.isfinite(c)) and np.all(c > 0)
+    assert "sequence_effects" not in fit.samples  # held fixed: no site
 
 
 def test_offset_fit_gives_arviz_its_sites_and_scores_with_the_offsets(offset_fit):
