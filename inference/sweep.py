@@ -17,7 +17,9 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
      so 3 must follow them directly;
   4. ``"split_merge"``: split-merge of features by sequential allocation
      (:mod:`inference.split_merge`); it targets ``p(F, z | y, hyperparameters)`` with the
-     transition weights, emission parameters and feature weights integrated out;
+     transition weights, emission parameters and feature weights integrated out; then
+     ``"swaps"`` (with sequence offsets): two features exchange their labels in one sequence,
+     same target (:func:`inference.split_merge.swap_once`);
   5. ``"hyper"``: stickiness and transition concentration by Metropolis-Hastings on ``p(gamma,
      kappa | F, z)`` with the transition weights integrated out (Dirichlet-multinomial);
   6. ``eta | z, F``, ``theta | z``, ``omega | F`` from their conjugate conditionals, then
@@ -640,10 +642,10 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     f, cur, ll_t = state.features, state.log_marginal, state.log_lik
     eta, omega, params = state.transition_weights, state.feature_weights, state.emission
     gamma, kappa, mass = state.transition_concentration, state.stickiness, state.ibp_mass
-    offsets = isinstance(params, OffsetParams)
-    if offsets:  # every move sees the current concentration of the offsets
+    has_offsets = isinstance(params, OffsetParams)
+    if has_offsets:  # every move sees the current concentration of the offsets
         fam = fam.with_concentration(params.concentration)
-    info = empty_info(dtype, 3 if offsets else 2)
+    info = empty_info(dtype, 3 if has_offsets else 2)
 
     if "features" in moves:
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t)
@@ -669,14 +671,14 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         info = info._replace(swap_tries=sw_counts[0], swap_accepts=sw_counts[1])
     counts = transition_counts(z, data.extent, num_feat, dtype)
     if "hyper" in moves and config.num_hyper_steps > 0:
-        if offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
+        if has_offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
             k_hyper, k_conc = jax.random.split(k_hyper)
         gamma, kappa, rate = update_hyper(k_hyper, counts, f, gamma, kappa, config)
-        if offsets and config.resample_sequence_effects:
+        if has_offsets and config.resample_sequence_effects:
             c, rate_c = update_concentration(k_conc, params.concentration, data, z, fam, config)
             fam = fam.with_concentration(c)
             rate = jnp.concatenate([rate, rate_c[None]])
-        elif offsets:
+        elif has_offsets:
             rate = jnp.concatenate([rate, jnp.zeros(1, dtype)])
         info = info._replace(hyper_accept_rate=rate)
     # Step 6: eta, omega and the unit-rate Gamma of the ibp_mass draw share one loggamma call
