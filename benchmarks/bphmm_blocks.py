@@ -82,6 +82,34 @@ R-hat <= 1.1 needs chains that move between them, i.e. split-merge proposals for
 travel states that are accepted. Larger blocks (20, 30 frames) lengthen the travel block and
 raise the Hamming; first-difference covariance priors split behaviours into wobble phases.
 
+The default testbed (``--easy``: ``TestbedConfig()``, the realistic profile, drivers with
+their own posture offsets), 12-frame blocks, Gaussian, L = 30, 300 + 300 sweeps x 4 chains;
+``sequence_effects`` = c gives each sequence its own means (``BPHMMConfig.sequence_effects``,
+with the swap move), held fixed::
+
+    c          seed states  1%  60f  Hamming  Rhat_K Rhat_ll Rhat_P  wall  last-draw Hamming
+    none         0     29   22   23   0.643    >99    1.25   6.6    242  0.642 0.643 0.644 0.643
+    0.05         0     11   10    8   0.263    5.0    2.58   3.5    209  0.263 0.286 0.172 0.267
+    0.2          0     12    9    7   0.117    2.7    2.37   3.0    212  0.256 0.160 0.121 0.118
+    0.2          1      9    8    6   0.097    4.0    2.01   2.5    320  0.154 0.147 0.137 0.132
+    0.2          2     13   11   11   0.169    1.3    2.02   4.5    164  0.129 0.169 0.199 0.201
+    0.5          0     11   11    8   0.130    2.8    2.45   4.0    320  0.217 0.216 0.155 0.130
+    learned      0     10   10    8   0.305    2.1    2.25   1.5    220  0.271 0.294 0.294 0.275
+
+Without offsets every behaviour is split by driver (23 persistent states for six behaviours,
+each state mostly one behaviour). With c = 0.2 at seed 0 each behaviour has one main state
+holding 81-93% of its frames (straight 87%, phone 81% with a second phone state of 1.6% of the
+frames), and the rest is the travel blocks' transient states. The chains still disagree
+(R-hat 1.3-4.5): chains whose last draw is closer to the truth have the higher collapsed log
+posterior (seed 0: 21036.7 and 20980.9 for the chains at Hamming 0.12, 20561.0 for the one at
+0.26), so it is mixing, not the model. With c resampled ("learned": from 0.2, Gamma(1, 1) prior) every
+chain settles at c = 0.018-0.020 (the offsets' covariance is cov_k / c, and the wheel marker,
+which barely moves within a pose, differs between drivers by ~14 mm), and at that c the
+offsets absorb the differences between phone, console and mirror, which share one state (their
+main states hold 40-54% of their frames); those chains' collapsed log posteriors at their own
+c (21277-21684) are above the c = 0.2 chains' at 0.2, so the tied covariance is the limit:
+offsets with a covariance of their own (not conjugate) are the next model.
+
 Commands (each appends to its JSON)::
 
     B="PYTHONPATH=. python benchmarks/bphmm_blocks.py"
@@ -96,6 +124,10 @@ Commands (each appends to its JSON)::
     $B --blocks 12 --models gaussian --easy
     $B --blocks 12 --models ar1,ar2,gaussian --chains 1
     $B --blocks 12 --models ar1,ar2 --coef-prior zero --chains 1
+    D="$B --blocks 12 --models gaussian --easy --warmup 300 --samples 300 --features 30"
+    $D; $D --extra '{"sequence_effects": 0.05}'; $D --extra '{"sequence_effects": 0.5}'
+    $D --seeds 0,1,2 --extra '{"sequence_effects": 0.2}'
+    $D --extra '{"sequence_effects": 0.2, "resample_sequence_effects": true}'
 """
 
 from __future__ import annotations
@@ -283,7 +315,7 @@ def fmt_row(r: dict) -> str:
     sweeps = f"{r['warmup']}+{r['samples']}x{r['chains']}"
     options = ",".join([r["coef_prior"] if r["model"] != "gaussian" else "",
                         "" if r["cov_from"] == "auto" else f"cov={r['cov_from']}",
-                        "easy" if r["easy"] else ""]
+                        "default-testbed" if r["easy"] else ""]
                        + [f"{k}={v}" for k, v in r.get("extra", {}).items()]).strip(",")
     options = ",".join(o for o in options.split(",") if o) or "-"
     return (f"{r['block']:>5} {r['model']:>8} {options:>18} {r['seed']:>4} {sweeps:>12} "
@@ -313,7 +345,8 @@ def main(argv=None):
                         choices=("auto", "data", "first_differences", "fixed"))
     parser.add_argument("--extra", default="{}",
                         help="JSON of further BPHMMConfig fields, e.g. '{\"stickiness\": 50}'")
-    parser.add_argument("--easy", action="store_true", help="today's default testbed")
+    parser.add_argument("--easy", action="store_true",
+                        help="the default TestbedConfig() (the realistic profile since issue 11)")
     parser.add_argument("--json", type=Path, default=None, help="append rows to this file")
     parser.add_argument("--jax-cache", default="/tmp/bphmm_blocks_jax_cache")
     parser.add_argument("--table", type=Path, nargs="*", default=None)
