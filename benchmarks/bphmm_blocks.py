@@ -102,13 +102,13 @@ holding 81-93% of its frames (straight 87%, phone 81% with a second phone state 
 frames), and the rest is the travel blocks' transient states. The chains still disagree
 (R-hat 1.3-4.5): chains whose last draw is closer to the truth have the higher collapsed log
 posterior (seed 0: 21036.7 and 20980.9 for the chains at Hamming 0.12, 20561.0 for the one at
-0.26), so it is mixing, not the model. With c resampled ("learned": from 0.2, Gamma(1, 1) prior) every
-chain settles at c = 0.018-0.020 (the offsets' covariance is cov_k / c, and the wheel marker,
-which barely moves within a pose, differs between drivers by ~14 mm), and at that c the
-offsets absorb the differences between phone, console and mirror, which share one state (their
-main states hold 40-54% of their frames); those chains' collapsed log posteriors at their own
-c (21277-21684) are above the c = 0.2 chains' at 0.2, so the tied covariance is the limit:
-offsets with a covariance of their own (not conjugate) are the next model.
+0.26), so it is mixing, not the model. With c resampled ("learned": from 0.2, Gamma(1, 1)
+prior) every chain settles at c = 0.018-0.020 (the offsets' covariance is cov_k / c, and the
+wheel marker, which barely moves within a pose, differs between drivers by ~14 mm), and at
+that c the offsets absorb the differences between phone, console and mirror, which share one
+state (their main states hold 40-54% of their frames); those chains' collapsed log posteriors
+at their own c (21277-21684) are above the c = 0.2 chains' at 0.2, so the tied covariance is
+the limit: offsets with a covariance of their own (not conjugate) are the next model.
 
 Commands (each appends to its JSON)::
 
