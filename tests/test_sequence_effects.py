@@ -178,7 +178,8 @@ def _offset_statistics(values, y):
 def test_geweke_with_sequence_offsets():
     """Every move on, masks, offsets of the means with their concentration resampled: the
     sweep leaves the joint invariant."""
-    config = geweke_config().replace(sequence_effects=2.0, sequence_effects_prior=(4.0, 2.0))
+    config = geweke_config().replace(sequence_effects=2.0, resample_sequence_effects=True,
+                                     sequence_effects_prior=(4.0, 2.0))
     prior_stats, chain_stats = run_geweke(config, num_iter=4000, num_prior=4000, seed=3,
                                           masked=True, statistics=_offset_statistics)
     assert np.isfinite(chain_stats).all()
@@ -268,3 +269,16 @@ def test_swap_leaves_the_collapsed_posterior_invariant(x64):
     assert rates["merge_accepts"] > 0.01 * num_draws, rates  # swaps tried and accepted
     assert p_full > P_FLOOR, (p_full, rates)
     assert p_summary > P_FLOOR, (p_summary, rates)
+
+
+@pytest.mark.slow
+def test_geweke_with_sequence_offsets_long():
+    """The same joint test at 40 000 iterations (``make test-slow``)."""
+    config = geweke_config().replace(sequence_effects=2.0, resample_sequence_effects=True,
+                                     sequence_effects_prior=(4.0, 2.0))
+    prior_stats, chain_stats = run_geweke(config, num_iter=40000, num_prior=40000, seed=5,
+                                          masked=True, statistics=_offset_statistics)
+    z = geweke_zscores(prior_stats, chain_stats, num_batches=50)
+    names = STAT_NAMES + ("offset_mean", "offset_abs", "log_concentration")
+    bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.0}
+    assert not bad, f"Geweke z-scores beyond 4.0: {bad}"
