@@ -17,7 +17,6 @@ from models.bphmm import BPHMMConfig
 from models.emissions import gaussian as gauss
 from tests.test_gibbs_geweke import (
     STAT_NAMES,
-    check,
     geweke_config,
     geweke_zscores,
     run_geweke,
@@ -187,7 +186,6 @@ def test_geweke_with_sequence_offsets():
     z = geweke_zscores(prior_stats, chain_stats)
     bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.5}
     assert not bad, f"Geweke z-scores beyond 4.5: {bad}"
-    check(z[:len(STAT_NAMES)], 4.5)
 
 
 def shifted_demonstrations(seed=0, num_seq=4, num_frames=300, seg=30, shift_sd=1.5):
@@ -225,8 +223,9 @@ def offset_fit():
 
 
 def test_a_behaviour_at_personal_postures_stays_one_feature(offset_fit):
-    """Without offsets these data need a feature per (behaviour, sequence) (12 states, measured
-    once: 9 to 12 by chain); with them the three behaviours are three features."""
+    """Without offsets these data get a feature per (behaviour, sequence) or so (measured once,
+    same fit without sequence_effects: 10 states, Hamming 0.625); with them the three
+    behaviours are three features."""
     from inference.gibbs import normalised_hamming
 
     fit, y, z = offset_fit
