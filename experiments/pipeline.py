@@ -135,10 +135,11 @@ SCALE_SETTINGS = {
     # sequence_effects = c, held fixed), measured with benchmarks/bphmm_blocks.py --easy at the
     # same settings, seed 0 (rows in benchmarks/bphmm_blocks.json): c = 0.05 Hamming 0.263,
     # c = 0.2 0.117 (each behaviour's main state holds 81-93% of its frames; the rest is the
-    # travel block of each switch and one split of phone), c = 0.5 see the JSON; c resampled
-    # settles at ~0.02 (the offsets' shape is tied to the within-state covariance, and the
-    # wheel marker barely moves within a pose while drivers differ there by ~14 mm) and then
-    # leaves features' identity across drivers weakly identified (Hamming 0.435).
+    # travel block of each switch and one split of phone; seeds 1 and 2: 0.097, 0.169),
+    # c = 0.5 0.130; c resampled settles at ~0.02 (the offsets' shape is tied to the
+    # within-state covariance, and the wheel marker barely moves within a pose while drivers
+    # differ there by ~14 mm), where the offsets bridge phone, console and mirror, which
+    # then share one state (Hamming 0.305).
     "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
