@@ -388,6 +388,8 @@ class BPHMMResult:
                         "feature_flips": st["feature_flips"],
                         "hyper_accept_rate": st["hyper_accept_rate"]}
         for move in ("birth", "death", "split", "merge", "swap"):
+            if f"{move}_tries" not in st:  # a fit saved before the move existed
+                continue
             tries, accepts = st[f"{move}_tries"], st[f"{move}_accepts"]
             with np.errstate(invalid="ignore", divide="ignore"):
                 sample_stats[f"{move}_accept_rate"] = np.where(tries > 0, accepts / tries, np.nan)
@@ -477,6 +479,8 @@ class BPHMMResult:
             rhat, ess = az.rhat(view), az.ess(view, method="bulk")
         acceptance = {}
         for move in ("birth", "death", "split", "merge", "swap"):
+            if f"{move}_tries" not in self.stats:  # a fit saved before the move existed
+                continue
             tries = int(self.stats[f"{move}_tries"].sum())
             acceptance[move] = (float(self.stats[f"{move}_accepts"].sum() / tries) if tries
                                 else float("nan"))
