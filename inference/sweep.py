@@ -187,15 +187,17 @@ class EmissionFamily:
             return gauss.offset_log_likelihood(emission.params, emission.offsets, y, mask)
         return self.family.log_likelihood(emission, y, mask)
 
-    def draw_emission(self, key, prior, data, z, num):
-        """Every state's parameters (and offsets) from their conditional given z."""
+    def draw_emission(self, key, prior, data, z, num, *, seq=None):
+        """Every state's parameters (and offsets) from their conditional given z (``seq``:
+        the per-sequence statistics of z, when the caller has them)."""
         c = self.concentration
         if c is None:
             stats = self.family.stats(data.y, data.mask, z, num)
             return self.family.sample(key, self.family.posterior(prior, stats))
         # Split, not fold_in(key, 1): that is the key sample() draws the means with.
         key, key_offsets = jax.random.split(key)
-        seq = gauss.sequence_stats(data.y, data.mask, z, num)
+        if seq is None:
+            seq = gauss.sequence_stats(data.y, data.mask, z, num)
         stats, _ = gauss.offset_stats(seq, c)
         params = self.family.sample(key, self.family.posterior(prior, stats))
         return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c),
@@ -520,15 +522,13 @@ def update_hyper(key, counts, f, gamma, kappa, config):
     return gamma, kappa, jnp.mean(acc, 0)
 
 
-def update_concentration(key, c, data, z, fam, config):
+def update_concentration(key, c, seq, prior, fam, config):
     """Step 5 (with sequence offsets): ``num_hyper_steps`` MH steps on the offsets'
     concentration c, target ``p(c | F, z, y)``: its Gamma prior times every feature's marginal
     likelihood with the means, covariances and offsets integrated out (so, as for the
-    transition hyperparameters, the unused offsets' prior draws do not pin it). Returns
-    (c, acceptance rate)."""
-    num = config.num_features
-    seq = gauss.sequence_stats(data.y, data.mask, z, num)
-    prior = fam.prior(data, num)
+    transition hyperparameters, the unused offsets' prior draws do not pin it). ``seq``: the
+    per-sequence statistics of z (``models.emissions.gaussian.sequence_stats``), ``prior``:
+    the emission prior of every feature. Returns (c, acceptance rate)."""
 
     def log_lik(x):
         stats, log_norm = gauss.offset_stats(seq, x)
@@ -670,12 +670,16 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
                                             kappa, mass)
         info = info._replace(swap_tries=sw_counts[0], swap_accepts=sw_counts[1])
     counts = transition_counts(z, data.extent, num_feat, dtype)
+    prior_all = fam.prior(data, num_feat)
+    # z is final from here on: steps 5 and 6 share its per-sequence statistics.
+    seq = gauss.sequence_stats(data.y, data.mask, z, num_feat) if has_offsets else None
     if "hyper" in moves and config.num_hyper_steps > 0:
         if has_offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
             k_hyper, k_conc = jax.random.split(k_hyper)
         gamma, kappa, rate = update_hyper(k_hyper, counts, f, gamma, kappa, config)
         if has_offsets and config.resample_sequence_effects:
-            c, rate_c = update_concentration(k_conc, params.concentration, data, z, fam, config)
+            c, rate_c = update_concentration(k_conc, params.concentration, seq, prior_all, fam,
+                                             config)
             fam = fam.with_concentration(c)
             rate = jnp.concatenate([rate, rate_c[None]])
         elif has_offsets:
@@ -689,7 +693,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_draws, [shape_g, shape_s, shape_a, shape_b,
                   jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
     eta = eta_from_log_gammas(f, log_g, log_s)
-    params = fam.draw_emission(k_theta, fam.prior(data, num_feat), data, z, num_feat)
+    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, seq=seq)
     omega = omega_from_log_gammas(log_x, log_y)
     if config.resample_ibp_mass:
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)

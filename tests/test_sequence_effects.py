@@ -264,10 +264,11 @@ def test_swap_leaves_the_collapsed_posterior_invariant(x64):
         return f, z, jnp.zeros_like(tried), tried, accepted  # is_split: none
 
     num_draws = 100_000
-    p_full, p_summary, _, rates = split_merge_exact("gaussian", num_draws, seed=4, move=swap)
+    p_full, _, _, rates = split_merge_exact("gaussian", num_draws, seed=4, move=swap)
     assert rates["merge_accepts"] > 0.01 * num_draws, rates  # swaps tried and accepted
     assert p_full > P_FLOOR, (p_full, rates)
-    assert p_summary > P_FLOOR, (p_summary, rates)
+    # (The split-merge test's coarse summary, features used and switched on, is invariant
+    # under a swap, so only the full histogram can see a wrong swap.)
 
 
 @pytest.mark.slow
