@@ -55,7 +55,6 @@ from inference import hmm
 from inference import sweep as sw
 from inference.segmentation import match_labels
 from models.bphmm import BPHMMConfig, emission_sites
-from models.emissions import gaussian as gauss
 from models.validation import check_int
 
 __all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
@@ -382,7 +381,7 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
             f = f.astype(bool)
             emission = fam.params_cls(*[a.astype(y.dtype) for a in params[:2]])
             if offsets:
-                ll = gauss.offset_log_likelihood(emission, params[2].astype(y.dtype), y, mask)
+                ll = fam.offset_log_likelihood(emission, params[2].astype(y.dtype), y, mask)
             else:
                 ll = fam.log_likelihood(emission, y, mask)
             ll = jnp.where(f[:, None, :], ll, -jnp.inf)

@@ -28,8 +28,8 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
 With sequence offsets (``config.sequence_effects``, :class:`OffsetParams`) the offsets are
 integrated out wherever the emission parameters are (steps 2 and 4, and step 5 updates their
 concentration c the same way, :func:`update_concentration`), drawn given z in step 6, and a
-birth proposes the sequence's own mean ``mean_k + offset_ik``, whose law is the NIW with kappa
-``kappa c / (kappa + c)``.
+birth proposes the sequence's own parameters (Gaussian: the mean ``mean_k + offset_ik``, whose
+law is the NIW with kappa ``kappa c / (kappa + c)``; VAR: the intercept plus ``offset_ik``).
 
 Steps 4 and 5 read no transition weight, emission parameter or feature weight, so the draws of
 step 6, which replace all of them, complete them into exact Gibbs steps (the "trimming"
@@ -57,7 +57,6 @@ from jaxtyping import Array, Bool, Float, Int
 from inference import hmm
 from models import emissions as em
 from models.bphmm import BPHMMConfig, extent_mask
-from models.emissions import gaussian as gauss
 
 __all__ = [
     "EmissionFamily",
@@ -105,10 +104,11 @@ class GibbsState(NamedTuple):
 
 
 class OffsetParams(NamedTuple):
-    """Gaussian emission parameters with sequence offsets (``config.sequence_effects``):
-    sequence i's mean of feature k is ``params.mean[k] + offsets[i, k]``."""
+    """Emission parameters with sequence offsets (``config.sequence_effects``): sequence i's
+    mean of feature k is ``params.mean[k] + offsets[i, k]`` (Gaussian), its intercept
+    ``params.coef[k, :, -1] + offsets[i, k]`` (VAR with ``ar_bias``)."""
 
-    params: Any  # GaussianParams, leading axis L
+    params: Any  # GaussianParams or ARParams, leading axis L
     offsets: Float[Array, "N L D"]
     concentration: Float[Array, ""]  # c: offsets ~ N(0, cov_k / c)
 
@@ -170,21 +170,21 @@ class EmissionFamily:
         prior = self.config.emission_prior(data.y.shape[-1], dtype, data.y, data.mask)
         return em.broadcast_prior(prior, num)
 
-    # With sequence offsets (config.sequence_effects = c; Gaussian only, models.emissions.
-    # gaussian explains the algebra) the states' parameters see the frames through statistics
-    # with the offsets integrated out; without, these are the family's own paths.
+    # With sequence offsets (config.sequence_effects = c; models.emissions.gaussian and .var
+    # explain the algebra) the states' parameters see the frames through statistics with the
+    # offsets integrated out; without, these are the family's own paths.
 
     def state_stats(self, y, mask, z, num):
         """(statistics of each state's (shared) parameters, [num] log normaliser or None)."""
         c = self.concentration
         if c is None:
             return self.family.stats(y, mask, z, num), None
-        return gauss.offset_stats(gauss.sequence_stats(y, mask, z, num), c)
+        return self.family.offset_stats(self.family.sequence_stats(y, mask, z, num), c)
 
     def state_log_likelihood(self, emission, y, mask):
         """[N, T, L] frame log-likelihoods under `emission` (params or OffsetParams)."""
         if isinstance(emission, OffsetParams):
-            return gauss.offset_log_likelihood(emission.params, emission.offsets, y, mask)
+            return self.family.offset_log_likelihood(emission.params, emission.offsets, y, mask)
         return self.family.log_likelihood(emission, y, mask)
 
     def draw_emission(self, key, prior, data, z, num, *, seq=None):
@@ -197,11 +197,11 @@ class EmissionFamily:
         # Split, not fold_in(key, 1): that is the key sample() draws the means with.
         key, key_offsets = jax.random.split(key)
         if seq is None:
-            seq = gauss.sequence_stats(data.y, data.mask, z, num)
-        stats, _ = gauss.offset_stats(seq, c)
+            seq = self.family.sequence_stats(data.y, data.mask, z, num)
+        stats, _ = self.family.offset_stats(seq, c)
         params = self.family.sample(key, self.family.posterior(prior, stats))
-        return OffsetParams(params, gauss.offset_draw(key_offsets, params, seq, c),
-                            jnp.asarray(c, params.mean.dtype))
+        return OffsetParams(params, self.family.offset_draw(key_offsets, params, seq, c),
+                            jnp.asarray(c, params.cov.dtype))
 
 
 def make_data(family: EmissionFamily, y, mask) -> SweepData:
@@ -385,13 +385,15 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     k = jax.random.categorical(k_slot, jnp.where(pool, 0.0, -jnp.inf)).astype(jnp.int32)
     k = jnp.where(possible, k, 0)
 
-    # With sequence offsets the move proposes sequence i's own mean m = mean_k + offset_ik
-    # (with cov_k), whose prior is the NIW with kappa c kappa / (kappa + c); on acceptance
-    # mean_k is drawn from its conditional given m, which cancels from the ratio.
+    # With sequence offsets the move proposes sequence i's own parameters (Gaussian: mean_k +
+    # offset_ik; VAR: the intercept + offset_ik), whose prior is `family.sequence_prior` (the
+    # NIW with kappa c kappa / (kappa + c); the MNIW with the intercept's variance + 1 / c); on
+    # acceptance the shared parameters and the offset are drawn from their conditional given
+    # the own ones (`family.shared_given_own`), which cancels from the ratio.
     offsets = params.offsets if isinstance(params, OffsetParams) else None
     shared = params.params if offsets is not None else params
     c = fam.concentration
-    prior_i = prior1 if offsets is None else gauss.sequence_prior(prior1, c)
+    prior_i = prior1 if offsets is None else fam.family.sequence_prior(prior1, c)
     y_i, mask_i = data.y[i][None], data.mask[i][None]
     # Statistics of sequence i's window only: the other sequences would add zeros, N times over.
     window = _window(k_win, i, data, config.birth_window)[i][None]
@@ -406,7 +408,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     theta_new = fam.sample(k_theta, proposal)
     theta_old = fam.params_cls(*[p[k][None] for p in shared])
     if offsets is not None:
-        theta_old = theta_old._replace(mean=theta_old.mean + offsets[i, k][None])
+        theta_old = fam.family.with_offset(theta_old, offsets[i, k][None])
     theta = fam.params_cls(*[jnp.where(birth, a, b) for a, b in zip(theta_new, theta_old)])
     log_prior = fam.log_prob(theta, prior_i)[0]
     log_q = jnp.logaddexp(jnp.log(rho) + log_prior,
@@ -428,15 +430,11 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     accept = possible & (log_u < log_ratio)  # NaN ratio -> reject
     born = theta_new
     if offsets is not None:
-        mean_k = gauss.mean_given_sequence_mean(k_mean,
-                                                jax.tree.map(lambda a: a[0], prior1),
-                                                theta_new.mean[0], theta_new.cov[0], c)
-        born = theta_new._replace(mean=mean_k[None])
+        born, offset_new = fam.family.shared_given_own(k_mean, prior1, theta_new, c)
     shared = fam.params_cls(*[
         p.at[k].set(jnp.where(accept & birth, n[0], p[k])) for p, n in zip(shared, born)])
     if offsets is not None:
-        offsets = offsets.at[i, k].set(jnp.where(accept & birth, theta_new.mean[0] - born.mean[0],
-                                                 offsets[i, k]))
+        offsets = offsets.at[i, k].set(jnp.where(accept & birth, offset_new[0], offsets[i, k]))
         params = params._replace(params=shared, offsets=offsets)
     else:
         params = shared
@@ -527,11 +525,11 @@ def update_concentration(key, c, seq, prior, fam, config):
     concentration c, target ``p(c | F, z, y)``: its Gamma prior times every feature's marginal
     likelihood with the means, covariances and offsets integrated out (so, as for the
     transition hyperparameters, the unused offsets' prior draws do not pin it). ``seq``: the
-    per-sequence statistics of z (``models.emissions.gaussian.sequence_stats``), ``prior``:
+    per-sequence statistics of z (the family's ``sequence_stats``), ``prior``:
     the emission prior of every feature. Returns (c, acceptance rate)."""
 
     def log_lik(x):
-        stats, log_norm = gauss.offset_stats(seq, x)
+        stats, log_norm = fam.family.offset_stats(seq, x)
         return jnp.sum(fam.log_marginal(prior, fam.posterior(prior, stats)) + log_norm)
 
     def body(c, key):
@@ -672,7 +670,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     counts = transition_counts(z, data.extent, num_feat, dtype)
     prior_all = fam.prior(data, num_feat)
     # z is final from here on: steps 5 and 6 share its per-sequence statistics.
-    seq = gauss.sequence_stats(data.y, data.mask, z, num_feat) if has_offsets else None
+    seq = fam.family.sequence_stats(data.y, data.mask, z, num_feat) if has_offsets else None
     if "hyper" in moves and config.num_hyper_steps > 0:
         if has_offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
             k_hyper, k_conc = jax.random.split(k_hyper)

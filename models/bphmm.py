@@ -13,9 +13,9 @@ Finite truncated beta process with ``L = config.num_features`` candidate feature
     z^i_t ~ pi^i_{z_{t-1}},  pi^i_j = eta^i_j * f_i / sum_k eta^i_jk f_ik    "states" [N, T]
     y^i_t ~ N(mean_z, cov_z)  or  N(coef_z x_t, cov_z)           "obs"                [N, T, D]
 
-optionally (``config.sequence_effects = c``, Gaussian) with sequence offsets of the means,
-``offset_ik ~ N(0, cov_k / c)`` ("emission_offsets" [N, L, D]) and ``y^i_t ~ N(mean_z +
-offset_iz, cov_z)``,
+optionally (``config.sequence_effects = c``) with sequence offsets ``offset_ik ~ N(0, cov_k /
+c)`` ("emission_offsets" [N, L, D]) of the means, ``y^i_t ~ N(mean_z + offset_iz, cov_z)``, or
+of the VAR intercepts (``ar_bias``), ``y^i_t ~ N(coef_z x_t + offset_iz, cov_z)``,
 
 with optional Gamma hyperpriors on ``ibp_mass``, ``transition_concentration`` and
 ``stickiness`` (sites of the same names). The normalised rows ``pi^i_j`` are the paper's
@@ -53,6 +53,7 @@ from jax.scipy.linalg import solve_triangular
 from numpyro.distributions import constraints
 
 from models import emissions as em
+from models.emissions.var import with_offsets
 from models.validation import check_int
 
 __all__ = [
@@ -90,15 +91,16 @@ class BPHMMConfig:
       prior_kappa, prior_dof, prior_cov_scale: NIW/MNIW prior on the emissions
         (``models.emissions.default_niw/default_mniw``; ``prior_dof=None`` means D + 2,
         E[cov] = prior_cov_scale * C). prior_col_precision: MNIW column precision.
-      sequence_effects: None (default) or a concentration c > 0, Gaussian emissions only:
-        each sequence has its own mean of every feature, ``mean_k + offset_ik`` with
-        ``offset_ik ~ N(0, cov_k / c)`` (site "emission_offsets" [N, L, D]), so a behaviour
+      sequence_effects: None (default) or a concentration c > 0: each sequence has its own
+        mean of every feature, ``mean_k + offset_ik`` with ``offset_ik ~ N(0, cov_k / c)``
+        (site "emission_offsets" [N, L, D]), or for VAR emissions (which then need
+        ``ar_bias=True``) its own intercept ``coef_k[:, -1] + offset_ik``, so a behaviour
         that every demonstrator shows at a personal posture stays one feature. c is the ratio
         of the within-state to the between-sequence variance: small c lets sequences differ
         much. The sampler integrates the offsets out wherever it integrates the emissions
-        out (models/emissions/gaussian.py gives the algebra). New recordings are decoded
-        with the offset integrated out frame by frame (cov_k (1 + 1 / c)), the law of a new
-        demonstrator. c is held fixed by default: it says how far a demonstrator's own
+        out (models/emissions/gaussian.py and var.py give the algebra). New recordings are
+        decoded with the offset integrated out frame by frame (cov_k (1 + 1 / c)), the law of
+        a new demonstrator. c is held fixed by default: it says how far a demonstrator's own
         posture may stray, relative to the spread within a behaviour, and the data alone
         identify it poorly (offsets as free as a small c allows let one feature stand for
         different behaviours in different sequences; tests/test_sequence_effects.py and
@@ -215,8 +217,9 @@ class BPHMMConfig:
             if isinstance(c, bool) or not (isinstance(c, (int, float)) and math.isfinite(c)
                                            and c > 0):
                 fail("sequence_effects", "must be None or a finite number > 0")
-            if self.emission != "gaussian":
-                fail("sequence_effects", "is implemented for emission='gaussian' only")
+            if self.emission == "ar" and not self.ar_bias:
+                fail("sequence_effects", "with emission='ar' offsets the intercept: set "
+                     "ar_bias=True")
         if self.ibp_concentration != 1.0:
             fail("ibp_concentration", "must be 1.0: the sampler implements the one-parameter "
                  "beta process (c = 1), as Fox et al. 2014 do")
@@ -501,8 +504,17 @@ class GaussianEmissions(dist.Distribution):
         return _masked_mvn(resid, _gather_chol(self.state_cov, self.states), self.mask)
 
 
+def _frame_coefs(coef, states):
+    """coef[L, D, P] or per sequence [N, L, D, P], states[N, T] -> [N, T, D, P]."""
+    if coef.ndim == 3:
+        return coef[states]
+    return jnp.take_along_axis(coef, states[..., None, None], axis=1)
+
+
 class AREmissions(dist.Distribution):
     """VAR(order): ``y_t ~ N(coef_{z_t} x_t, cov_{z_t})`` at usable frames (``ar_mask``).
+
+    ``coef`` is ``[L, D, P]`` or, with sequence offsets, ``[N, L, D, P]``.
 
     Event ``[T, D]``, batch ``[N]``. Frames that are not usable are conditioned on; ``sample``
     draws them as exogenous ``N(0, I)`` (independent of every latent variable).
@@ -531,7 +543,7 @@ class AREmissions(dist.Distribution):
                            jax.random.normal(key, (num_seq, num_frames, d), self.coef.dtype))
         exo = jax.random.normal(jax.random.fold_in(key, 1), (num_seq, num_frames, d),
                                 self.coef.dtype)
-        coef_t = jnp.swapaxes(self.coef[self.states], 0, 1)  # [T, N, D, P]
+        coef_t = jnp.swapaxes(_frame_coefs(self.coef, self.states), 0, 1)  # [T, N, D, P]
 
         def step(lags, inp):
             coef, e, x0, ok = inp  # lags [N, r, D], newest first
@@ -552,7 +564,7 @@ class AREmissions(dist.Distribution):
         y = jnp.where(self.mask[..., None], value, 0.0)
         family = em.VARFamily(self.order, self.bias)
         x, usable = family.design(y), family.usable(self.mask)
-        pred = jnp.einsum("ntdp,ntp->ntd", self.coef[self.states], x)
+        pred = jnp.einsum("ntdp,ntp->ntd", _frame_coefs(self.coef, self.states), x)
         return _masked_mvn(y - pred, _gather_chol(self.state_cov, self.states), usable)
 
 
@@ -616,15 +628,6 @@ def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
             "emission_mean",
             dist.MultivariateNormal(jnp.broadcast_to(prior.loc, (num_features, dim)),
                                     covariance_matrix=cov_site / prior.kappa).to_event(1))
-        if config.sequence_effects is not None:
-            c = _hyper("sequence_effects", config.sequence_effects,
-                       config.resample_sequence_effects, config.sequence_effects_prior)
-            offsets = numpyro.sample(
-                "emission_offsets",
-                dist.MultivariateNormal(
-                    jnp.zeros((num_sequences, num_features, dim), dtype),
-                    covariance_matrix=cov_site / c).to_event(2))
-            mean = mean + offsets  # [N, L, D]: sequence i's own means
     else:
         col_cov = jnp.linalg.inv(prior.col_precision)
         coef = numpyro.sample(
@@ -633,6 +636,18 @@ def bphmm_model(y=None, mask=None, *, config: BPHMMConfig, num_sequences=None,
                               jnp.linalg.cholesky(cov_site),
                               jnp.broadcast_to(jnp.linalg.cholesky(col_cov),
                                                (num_features,) + col_cov.shape)).to_event(1))
+    if config.sequence_effects is not None:
+        c = _hyper("sequence_effects", config.sequence_effects,
+                   config.resample_sequence_effects, config.sequence_effects_prior)
+        offsets = numpyro.sample(
+            "emission_offsets",
+            dist.MultivariateNormal(
+                jnp.zeros((num_sequences, num_features, dim), dtype),
+                covariance_matrix=cov_site / c).to_event(2))
+        if config.emission == "gaussian":
+            mean = mean + offsets  # [N, L, D]: sequence i's own means
+        else:
+            coef = with_offsets(coef, offsets)  # [N, L, D, P]: own intercepts
 
     states = numpyro.sample("states", FeatureMarkovChain(features, eta, extent_mask(mask))
                             .to_event(1))

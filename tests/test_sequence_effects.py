@@ -1,8 +1,10 @@
-"""Sequence offsets of the Gaussian means (``BPHMMConfig.sequence_effects``).
+"""Sequence offsets of the Gaussian means and of the VAR intercepts
+(``BPHMMConfig.sequence_effects``).
 
 Exact checks of the algebra (offsets integrated out: a stacked multivariate normal; the
-collapsed marginal by Chib's identity; the offsets' conditional by Gaussian conditioning), then
-Geweke's joint test of the whole sweep with offsets on.
+collapsed marginal by Chib's identity; the offsets' conditional by Gaussian conditioning; the
+birth move's factorisation of the prior), for both families, then Geweke's joint test of the
+whole sweep with offsets on.
 """
 
 import jax
@@ -15,6 +17,7 @@ from inference import sweep as sw
 from models import emissions as em
 from models.bphmm import BPHMMConfig
 from models.emissions import gaussian as gauss
+from models.emissions import var
 from tests.test_gibbs_geweke import (
     STAT_NAMES,
     geweke_config,
@@ -164,8 +167,159 @@ def test_config_refuses_bad_sequence_effects():
         BPHMMConfig(sequence_effects=0.0)
     with pytest.raises(ValueError, match="sequence_effects"):
         BPHMMConfig(sequence_effects=True)
-    with pytest.raises(ValueError, match="gaussian"):
+    with pytest.raises(ValueError, match="ar_bias=True"):
         BPHMMConfig(emission="ar", sequence_effects=1.0)
+    BPHMMConfig(emission="ar", ar_bias=True, sequence_effects=1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# VAR(r) with offsets of the intercept: y_t = coef_k x_t + offset_ik + e_t
+
+
+def _var_problem(seed=0, order=1, num_seq=3, num_frames=8, dim=2, num_states=2):
+    y, mask, z = _problem(seed, num_seq, num_frames, dim, num_states)
+    fam = em.VARFamily(order, bias=True)
+    rng = np.random.default_rng(seed + 100)
+    p = fam.num_columns(dim)
+    coef = rng.normal(size=(num_states, dim, p)) * 0.5
+    cov = np.stack([_random_spd(rng, dim) for _ in range(num_states)])
+    return y, mask, z, fam, em.ARParams(jnp.asarray(coef), jnp.asarray(cov))
+
+
+def _var_frames(fam, y, mask, z, i, k):
+    """(responses [n, D], design [n, P]) of sequence i's usable frames in state k."""
+    x = np.asarray(fam.design(jnp.where(mask[..., None], y, 0)))[i]
+    use = np.asarray(fam.usable(mask))[i] & (np.asarray(z[i]) == k)
+    return np.asarray(y[i])[use], x[use]
+
+
+def _var_log_lik_offsets_out(fam, y, mask, z, params, k, c=C):
+    total = 0.0
+    for i in range(y.shape[0]):
+        resp, x = _var_frames(fam, y, mask, z, i, k)
+        n = len(resp)
+        if n == 0:
+            continue
+        resid = resp - x @ np.asarray(params.coef[k]).T
+        big = np.kron(np.eye(n) + np.ones((n, n)) / c, np.asarray(params.cov[k]))
+        total += sps.multivariate_normal(np.zeros(n * resp.shape[1]), big).logpdf(
+            resid.reshape(-1))
+    return total
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_var_integrated_likelihood_is_the_stacked_normal(order, x64):
+    y, mask, z, fam, params = _var_problem(order=order)
+    stats, log_norm = var.offset_stats(fam.sequence_stats(y, mask, z, 2), C)
+    for k in range(2):
+        a, cov = np.asarray(params.coef[k]), np.asarray(params.cov[k])
+        n = float(stats.count[k])
+        syx, sxx, syy = (np.asarray(v[k]) for v in (stats.sum_yx, stats.sum_xx, stats.sum_yy))
+        resid_sq = syy - a @ syx.T - syx @ a.T + a @ sxx @ a.T  # sum of shrunk r r^T
+        ours = (-0.5 * n * 2 * np.log(2 * np.pi) - 0.5 * n * np.linalg.slogdet(cov)[1]
+                - 0.5 * np.trace(np.linalg.solve(cov, resid_sq)) + float(log_norm[k]))
+        np.testing.assert_allclose(ours, _var_log_lik_offsets_out(fam, y, mask, z, params, k),
+                                   rtol=1e-10)
+
+
+def test_var_offset_likelihood_is_each_sequences_own_var(x64):
+    """Frame log-likelihoods with offsets = the plain VAR's under each sequence's own
+    intercepts (`with_offsets`), sequence by sequence."""
+    y, mask, _, fam, params = _var_problem(order=2)
+    offsets = jnp.asarray(np.random.default_rng(5).normal(size=(y.shape[0], 2, 2)))
+    ours = fam.offset_log_likelihood(params, offsets, y, mask)
+    for i in range(y.shape[0]):
+        own = fam.with_offset(params, offsets[i])
+        np.testing.assert_allclose(ours[i], fam.log_likelihood(own, y[i:i + 1], mask[i:i + 1])[0],
+                                   rtol=1e-12)
+
+
+def test_var_collapsed_marginal_by_chib(x64):
+    y, mask, z, _, _ = _var_problem(seed=1)
+    config = BPHMMConfig(num_features=2, emission="ar", ar_bias=True, sequence_effects=C,
+                         prior_cov_from="fixed", prior_coef_from="zero", prior_dof=5.0)
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, y, mask)
+    prior = fam.prior(data, 2)
+    stats, log_norm = fam.state_stats(data.y, data.mask, z, 2)
+    post = fam.posterior(prior, stats)
+    collapsed = np.asarray(fam.log_marginal(prior, post) + log_norm)
+    rng = np.random.default_rng(11)
+    for k in range(2):
+        for _ in range(3):
+            theta = em.ARParams(jnp.asarray(rng.normal(size=(1, 2, 3)) * 0.5),
+                                jnp.asarray(_random_spd(rng, 2))[None])
+            one = jax.tree.map(lambda a, k=k: a[k:k + 1], (prior, post))
+            full = em.ARParams(jnp.repeat(theta.coef, 2, 0), jnp.repeat(theta.cov, 2, 0))
+            chib = (_var_log_lik_offsets_out(fam.family, y, mask, z, full, k)
+                    + float(fam.log_prob(theta, one[0])[0]) - float(fam.log_prob(theta, one[1])[0]))
+            np.testing.assert_allclose(collapsed[k], chib, rtol=1e-9)
+
+
+def test_var_offset_draws_match_gaussian_conditioning():
+    y, mask, z, fam, params = _var_problem(seed=2, num_seq=2, num_frames=7)
+    seq = fam.sequence_stats(y, mask, z, 2)
+    num = 20000
+    draws = np.asarray(jax.vmap(lambda key: var.offset_draw(key, params, seq, C))(
+        jax.random.split(jax.random.PRNGKey(0), num)))
+    for i in range(2):
+        for k in range(2):
+            cov = np.asarray(params.cov[k])
+            resp, x = _var_frames(fam, y, mask, z, i, k)
+            n = len(resp)
+            prior = cov / C
+            if n == 0:
+                loc, post = np.zeros(2), prior
+            else:
+                cross = np.tile(prior, (1, n))
+                big = np.kron(np.eye(n), cov) + np.kron(np.ones((n, n)), prior)
+                resid = (resp - x @ np.asarray(params.coef[k]).T).reshape(-1)
+                loc = cross @ np.linalg.solve(big, resid)
+                post = prior - cross @ np.linalg.solve(big, cross.T)
+            d = draws[:, i, k]
+            se = np.sqrt(np.diag(post) / num)
+            assert np.all(np.abs(d.mean(0) - loc) < 4.5 * se), (i, k, d.mean(0), loc)
+            np.testing.assert_allclose(np.var(d, 0), np.diag(post), rtol=4.5 * np.sqrt(2 / num))
+
+
+def _mn_logpdf(a, loc, cov, col_cov):
+    """log MN(a; loc, row cov `cov`, column cov `col_cov`) by vec (column-stacking)."""
+    return sps.multivariate_normal(loc.T.reshape(-1), np.kron(col_cov, cov)).logpdf(
+        a.T.reshape(-1))
+
+
+def test_var_birth_conditional_is_the_priors_factorisation(x64):
+    """MN(coef; M, cov, K^-1) N(o; 0, cov / c) = MN(own; M, cov, K'^-1) N(o; conditional),
+    own = coef + o e^T: the identity behind the birth move's proposal of a sequence's own
+    coefficients, with a non-diagonal column precision K."""
+    rng = np.random.default_rng(4)
+    d, p = 2, 3
+    cov = _random_spd(rng, d)
+    col_prec = _random_spd(rng, p)
+    loc = rng.normal(size=(d, p))
+    prior = em.MNIW(jnp.asarray(loc), jnp.asarray(col_prec), jnp.asarray(5.0), jnp.asarray(cov))
+    seq_prior = var.sequence_prior(prior, C)
+    k_pp, k_e = col_prec[-1, -1], col_prec[:, -1]
+    e = np.eye(p)[-1]
+    for _ in range(3):
+        coef, o = rng.normal(size=(d, p)), rng.normal(size=d)
+        own = coef + np.outer(o, e)
+        lhs = (_mn_logpdf(coef, loc, cov, np.linalg.inv(col_prec))
+               + sps.multivariate_normal(np.zeros(d), cov / C).logpdf(o))
+        cond_loc = (own - loc) @ k_e / (C + k_pp)
+        rhs = (_mn_logpdf(own, loc, cov, np.linalg.inv(np.asarray(seq_prior.col_precision)))
+               + sps.multivariate_normal(cond_loc, cov / (C + k_pp)).logpdf(o))
+        np.testing.assert_allclose(lhs, rhs, rtol=1e-10)
+    own_params = em.ARParams(jnp.asarray(own), jnp.asarray(cov))
+    fam = em.VARFamily(1, bias=True)
+    num = 20000
+    shared, offsets = jax.vmap(lambda key: fam.shared_given_own(key, prior, own_params, C))(
+        jax.random.split(jax.random.PRNGKey(1), num))
+    shared, offsets = np.asarray(shared.coef), np.asarray(offsets)
+    np.testing.assert_allclose(shared + offsets[:, :, None] * e, np.broadcast_to(own, shared.shape),
+                               atol=1e-12)  # the own coefficients are kept
+    se = np.sqrt(np.diag(cov) / (C + k_pp) / num)
+    assert np.all(np.abs(offsets.mean(0) - cond_loc) < 4.5 * se)
 
 
 def _offset_statistics(values, y):
@@ -174,11 +328,13 @@ def _offset_statistics(values, y):
         jnp.mean(off), jnp.mean(jnp.abs(off)), jnp.log(values["sequence_effects"])])])
 
 
-def test_geweke_with_sequence_offsets():
-    """Every move on, masks, offsets of the means with their concentration resampled: the
-    sweep leaves the joint invariant."""
-    config = geweke_config().replace(sequence_effects=2.0, resample_sequence_effects=True,
-                                     sequence_effects_prior=(4.0, 2.0))
+@pytest.mark.parametrize("emission", ["gaussian", "ar"])
+def test_geweke_with_sequence_offsets(emission):
+    """Every move on, masks, offsets (of the means; of the VAR(1) intercepts) with their
+    concentration resampled: the sweep leaves the joint invariant."""
+    config = geweke_config(emission).replace(
+        sequence_effects=2.0, resample_sequence_effects=True, sequence_effects_prior=(4.0, 2.0),
+        ar_bias=emission == "ar")
     prior_stats, chain_stats = run_geweke(config, num_iter=4000, num_prior=4000, seed=3,
                                           masked=True, statistics=_offset_statistics)
     assert np.isfinite(chain_stats).all()

@@ -277,8 +277,8 @@ def mean_given_sequence_mean(key: Array, prior: NIW, seq_mean: Array, cov: Array
                              concentration) -> Array:
     """A draw of mean_k given one sequence's mean ``m = mean_k + offset`` and cov_k (the
     only sequence that uses the state): ``N((kappa loc + c m) / (kappa + c), cov_k /
-    (kappa + c))``."""
-    kappa = prior.kappa
+    (kappa + c))`` (batched over leading axes)."""
+    kappa = jnp.asarray(prior.kappa)[..., None]
     loc = (kappa * prior.loc + concentration * seq_mean) / (kappa + concentration)
     eps = jax.random.normal(key, loc.shape, loc.dtype)
     return loc + jnp.einsum("...ij,...j->...i", jnp.linalg.cholesky(cov), eps,
@@ -338,6 +338,41 @@ class GaussianFamily:
         """The mean ``loc`` and the inverse-Wishart mode ``scale / (dof + D + 1)`` (finite for
         every ``dof``)."""
         return _point(posterior)
+
+    # Sequence offsets of the means (see :func:`offset_stats`).
+
+    def sequence_stats(self, y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
+        """Per-sequence statistics of each state's observed frames."""
+        return sequence_stats(y, mask, z, num_states)
+
+    def offset_stats(self, seq: GaussianStats, concentration) -> tuple[GaussianStats, Array]:
+        """Pooled statistics with the offsets integrated out, and the ``[K]`` log normaliser."""
+        return offset_stats(seq, concentration)
+
+    def offset_draw(self, key: Array, params: GaussianParams, seq: GaussianStats,
+                    concentration) -> Array:
+        """``[N, K, D]`` offsets from their conditional given the parameters and the frames."""
+        return offset_draw(key, params, seq, concentration)
+
+    def offset_log_likelihood(self, params: GaussianParams, offsets: Array, y: Array,
+                              mask: Array) -> Array:
+        """`[N, T, K]` frame log-likelihoods with sequence offsets."""
+        return offset_log_likelihood(params, offsets, y, mask)
+
+    def sequence_prior(self, prior: NIW, concentration) -> NIW:
+        """The prior of one sequence's own parameters (shared ones plus its offset)."""
+        return sequence_prior(prior, concentration)
+
+    def with_offset(self, params: GaussianParams, offsets: Array) -> GaussianParams:
+        """One sequence's own parameters: ``offsets[K, D]`` added to the means."""
+        return params._replace(mean=params.mean + offsets)
+
+    def shared_given_own(self, key: Array, prior: NIW, own: GaussianParams,
+                         concentration) -> tuple[GaussianParams, Array]:
+        """(shared parameters, offset) drawn given one sequence's own parameters, which only
+        that sequence uses: the shared mean from its conditional, the offset the rest."""
+        mean = mean_given_sequence_mean(key, prior, own.mean, own.cov, concentration)
+        return own._replace(mean=mean), own.mean - mean
 
 
 # --------------------------------------------------------------------------------------------

@@ -50,6 +50,7 @@ from models.validation import check_finite, check_int
 __all__ = [
     "MNIW",
     "ARParams",
+    "ARSequenceStats",
     "ARStats",
     "VARFamily",
     "ar_log_likelihood",
@@ -291,6 +292,125 @@ def _point(post: MNIW) -> ARParams:
     return ARParams(post.loc, post.scale / (post.dof + d + 1)[..., None, None])
 
 
+# --------------------------------------------------------------------------------------------
+# Sequence offsets of the intercept (BPHMMConfig.sequence_effects = c, with a bias column):
+# sequence i's frames in state k follow ``y_t = coef_k x_t + offset_ik + e_t`` with
+# ``offset_ik ~ N(0, cov_k / c)``. Integrating the offset out gives the frames' residuals
+# ``Y - X coef_k^T`` the row covariance ``V = I + J / c`` (column covariance cov_k), and
+# ``V^{-1} = I - J / (n + c)``, ``|V| = (n + c) / c``: the matrix-normal likelihood with every
+# sum shrunk by its sequence's totals, ``Sxx - s_x s_x^T / (n + c)`` and so on, times
+# ``(c / (n + c))^{D/2}``. The MNIW prior stays conjugate (:func:`offset_stats`). The Gaussian
+# family is the case ``x_t = 1`` (models.emissions.gaussian).
+
+
+class ARSequenceStats(NamedTuple):
+    """Per-sequence statistics ``[N, K, ...]`` of each state's usable VAR frames."""
+
+    count: Array  # [N, K]
+    sum_x: Array  # [N, K, P]
+    sum_y: Array  # [N, K, D]
+    sum_xx: Array  # [N, K, P, P]
+    sum_yx: Array  # [N, K, D, P]
+    sum_yy: Array  # [N, K, D, D]
+
+
+@partial(jax.jit, static_argnames=("num_states", "order", "bias"))
+def sequence_stats(y: Array, mask: Array, z: Array, num_states: int, order: int,
+                   bias: bool) -> ARSequenceStats:
+    """Per-sequence statistics of each state's usable frames (:func:`ar_mask`)."""
+    y = jnp.where(mask[..., None], y, 0)
+    x = _lagged_design(y, order, bias)
+    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * _ar_mask(mask, order)[..., None]
+
+    def sums(a, b):
+        return jnp.einsum("ntk,nti,ntj->nkij", w, a, b, precision=HIGHEST)
+
+    return ARSequenceStats(
+        jnp.sum(w, axis=1), jnp.einsum("ntk,ntp->nkp", w, x, precision=HIGHEST),
+        jnp.einsum("ntk,ntd->nkd", w, y, precision=HIGHEST), sums(x, x), sums(y, x), sums(y, y))
+
+
+def _outer(a, b):
+    return a[..., :, None] * b[..., None, :]
+
+
+@jax.jit
+def offset_stats(seq: ARSequenceStats, concentration) -> tuple[ARStats, Array]:
+    """Per-sequence statistics -> (pooled statistics of (coef_k, cov_k) with the offsets
+    integrated out, ``[K]`` log normaliser ``(D/2) sum_i log(c / (n_ik + c))``)."""
+    d = seq.sum_y.shape[-1]
+    inv = 1.0 / (seq.count + concentration)[..., None, None]  # [N, K, 1, 1]
+    stats = ARStats(jnp.sum(seq.count, 0),
+                    jnp.sum(seq.sum_xx - inv * _outer(seq.sum_x, seq.sum_x), 0),
+                    jnp.sum(seq.sum_yx - inv * _outer(seq.sum_y, seq.sum_x), 0),
+                    jnp.sum(seq.sum_yy - inv * _outer(seq.sum_y, seq.sum_y), 0))
+    keep = concentration / (seq.count + concentration)
+    return stats, 0.5 * d * jnp.sum(jnp.log(keep), 0)
+
+
+@jax.jit
+def offset_draw(key: Array, params: ARParams, seq: ARSequenceStats, concentration) -> Array:
+    """``[N, K, D]`` offsets from their conditional given (coef_k, cov_k) and the frames:
+    ``N((s_y - coef_k s_x) / (n + c), cov_k / (n + c))``."""
+    prec = seq.count + concentration  # [N, K]
+    resid = seq.sum_y - jnp.einsum("kdp,nkp->nkd", params.coef, seq.sum_x, precision=HIGHEST)
+    loc = resid / prec[..., None]
+    eps = jax.random.normal(key, loc.shape, loc.dtype)
+    chol = jnp.linalg.cholesky(params.cov)
+    return loc + jnp.einsum("kij,nkj->nki", chol, eps, precision=HIGHEST) / jnp.sqrt(
+        prec)[..., None]
+
+
+def with_offsets(coef: Array, offsets: Array) -> Array:
+    """Sequence-specific coefficients: ``offsets[..., D]`` added to the intercept column of
+    ``coef[..., D, P]`` (broadcast over leading axes)."""
+    return jnp.concatenate([jnp.broadcast_to(coef[..., :-1], offsets.shape[:-1]
+                                             + coef.shape[-2:-1] + (coef.shape[-1] - 1,)),
+                            (coef[..., -1] + offsets)[..., None]], axis=-1)
+
+
+def sequence_prior(prior: MNIW, concentration) -> MNIW:
+    """The MNIW law of one sequence's own coefficients (intercept + offset, with cov_k): the
+    column covariance gains ``e e^T / c`` (e the intercept column), so by Sherman-Morrison
+    the column precision becomes ``K - (K e)(K e)^T / (c + K_PP)``."""
+    k_e = prior.col_precision[..., :, -1]
+    k_pp = prior.col_precision[..., -1, -1]
+    col = prior.col_precision - _outer(k_e, k_e) / (concentration + k_pp)[..., None, None]
+    return prior._replace(col_precision=sym(col))
+
+
+def offset_given_sequence_coef(key: Array, prior: MNIW, own: ARParams, concentration) -> Array:
+    """A draw of the offset given one sequence's own coefficients ``coef_k + offset e^T`` and
+    cov_k (the only sequence that uses the state; then ``coef_k`` is ``own`` less the offset
+    in the intercept): ``N((own - M) K e / (c + K_PP), cov_k / (c + K_PP))``."""
+    k_pp = prior.col_precision[..., -1, -1]
+    k_e = prior.col_precision[..., :, -1]
+    prec = concentration + k_pp
+    loc = jnp.einsum("...dp,...p->...d", own.coef - prior.loc, k_e,
+                     precision=HIGHEST) / prec[..., None]
+    eps = jax.random.normal(key, loc.shape, loc.dtype)
+    return loc + jnp.einsum("...ij,...j->...i", jnp.linalg.cholesky(own.cov), eps,
+                            precision=HIGHEST) / jnp.sqrt(prec)[..., None]
+
+
+@partial(jax.jit, static_argnames=("order", "bias"))
+def offset_log_likelihood(params: ARParams, offsets: Array, y: Array, mask: Array, order: int,
+                          bias: bool) -> Array:
+    """`[N, T, K]` frame log-likelihoods with sequence offsets `[N, K, D]` of the intercept
+    (0 at unusable frames)."""
+    y = jnp.where(mask[..., None], y, 0)
+    x = _lagged_design(y, order, bias)
+    usable = _ar_mask(mask, order)
+
+    def one_state(p):
+        coef, cov, off = p  # [D, P], [D, D], [N, D]
+        pred = jnp.einsum("ntp,dp->ntd", x, coef, precision=HIGHEST) + off[:, None, :]
+        return mvn_logpdf_resid(y - pred, cov)
+
+    ll = lax.map(one_state, (params.coef, params.cov, jnp.swapaxes(offsets, 0, 1)))
+    return jnp.where(usable[..., None], jnp.moveaxis(ll, 0, -1), 0)
+
+
 @dataclass(frozen=True)
 class VARFamily:
     """The VAR(``order``) family's fast paths (no validation), following
@@ -348,6 +468,42 @@ class VARFamily:
     def point(self, posterior: MNIW) -> ARParams:
         """Coefficients ``loc`` and the inverse-Wishart mode ``scale / (dof + D + 1)``."""
         return _point(posterior)
+
+    # Sequence offsets of the intercept (needs ``bias``; see :func:`offset_stats`).
+
+    def sequence_stats(self, y: Array, mask: Array, z: Array,
+                       num_states: int) -> ARSequenceStats:
+        """Per-sequence statistics of each state's usable frames."""
+        return sequence_stats(y, mask, z, num_states, self.order, self.bias)
+
+    def offset_stats(self, seq: ARSequenceStats, concentration) -> tuple[ARStats, Array]:
+        """Pooled statistics with the offsets integrated out, and the ``[K]`` log normaliser."""
+        return offset_stats(seq, concentration)
+
+    def offset_draw(self, key: Array, params: ARParams, seq: ARSequenceStats,
+                    concentration) -> Array:
+        """``[N, K, D]`` offsets from their conditional given the parameters and the frames."""
+        return offset_draw(key, params, seq, concentration)
+
+    def offset_log_likelihood(self, params: ARParams, offsets: Array, y: Array,
+                              mask: Array) -> Array:
+        """`[N, T, K]` frame log-likelihoods with sequence offsets."""
+        return offset_log_likelihood(params, offsets, y, mask, self.order, self.bias)
+
+    def sequence_prior(self, prior: MNIW, concentration) -> MNIW:
+        """The prior of one sequence's own parameters (shared ones plus its offset)."""
+        return sequence_prior(prior, concentration)
+
+    def with_offset(self, params: ARParams, offsets: Array) -> ARParams:
+        """One sequence's own parameters: ``offsets[K, D]`` added to the intercepts."""
+        return params._replace(coef=with_offsets(params.coef, offsets))
+
+    def shared_given_own(self, key: Array, prior: MNIW, own: ARParams,
+                         concentration) -> tuple[ARParams, Array]:
+        """(shared parameters, offset) drawn given one sequence's own parameters, which only
+        that sequence uses: the offset from its conditional, the intercept less it."""
+        offset = offset_given_sequence_coef(key, prior, own, concentration)
+        return own._replace(coef=with_offsets(own.coef, -offset)), offset
 
 
 # --------------------------------------------------------------------------------------------
