@@ -19,7 +19,6 @@ search itself is deterministic.
 
 from __future__ import annotations
 
-import heapq
 from functools import partial
 
 import jax
@@ -39,6 +38,8 @@ from models.rng import streams
 DEDUP_TOL = 1e-9  # two beliefs closer than this in L1 are one point of the belief set
 _PAD = 32  # the backups see the set padded to a multiple of this (few compilations)
 _CACHE_BYTES = 2**29  # largest cache of sawtooth ratios the backups keep
+_EPS_SHARE = 0.5  # a trial's gap target at b0: this share of gap_tol |upper|
+_SPARSE_SHARE = 3  # sparse sawtooth points when S >= this times their support
 
 
 def _choice(rng, p):
@@ -206,31 +207,6 @@ def _policy_beliefs(pomdp: POMDP, policy: AlphaPolicy, rng: np.random.Generator,
 
 
 
-class _Bounds:
-    """Host-side (float64 numpy) bounds from one run of the backups: `lower(k, x)` and
-    `upper(k, x)` at unnormalised beliefs x [m, S] with k steps to go (both homogeneous)."""
-
-    def __init__(self, B, Gs, Us, Qfib):
-        self.B, self.Gs, self.Us = B, np.asarray(Gs, np.float64), np.asarray(Us, np.float64)
-        self.Q = np.asarray(Qfib, np.float64)
-        self.corners = [_corner_values(B, self.Us[k], self.Q[k].max(axis=1), np)
-                        for k in range(self.Q.shape[0])]
-
-    # einsum, not @: numpy's threaded BLAS stalls on small products beside XLA's threads
-    def lower(self, k, x):
-        return np.einsum("ms,ns->mn", x, self.Gs[k - 1]).max(axis=1)
-
-    def upper(self, k, x, sawtooth=True):
-        fib = np.einsum("ms,sa->ma", x, self.Q[k - 1]).max(axis=1)
-        if not sawtooth:
-            return fib
-        chunk = max(1, 2**22 // (self.B.size + 1))  # bounds the [m, n, S] ratio array
-        saw = np.concatenate([_sawtooth(x[i:i + chunk], self.B, self.Us[k - 1],
-                                        self.corners[k - 1], np)
-                              for i in range(0, x.shape[0], chunk)])
-        return np.minimum(fib, saw)
-
-
 def _roots(b0, E1, convention):
     """Unnormalised beliefs at the first decision: P(o_1) b(.|o_1) (observe-first) or b0."""
     if convention == "act_first":
@@ -239,43 +215,325 @@ def _roots(b0, E1, convention):
     return joint[joint.sum(axis=1) > 0]
 
 
-def _search(bounds: _Bounds, T, E3, R, roots, horizon, discount, kept, *, budget: int,
-            sawtooth: bool, min_gap: float) -> int:
-    """Best-first forward search over the probability-weighted bound gap; adds up to `budget`
-    new beliefs to `kept` and returns how many it added.
+@jax.jit
+def _best_plans(X, G, num_alphas):
+    """(value, index) of the best of the first `num_alphas` plans (rows of G) at each row of
+    the unnormalised beliefs X `[q, S]`."""
+    scores = jnp.where(jnp.arange(G.shape[0])[None] < num_alphas, X @ G.T, -jnp.inf)
+    idx = scores.argmax(axis=1)
+    return jnp.take_along_axis(scores, idx[:, None], axis=1)[:, 0], idx
 
-    A node is x = P(history) b (unnormalised), so its gap U(x) - L(x) is already weighted. Its
-    children follow the action maximising the upper bound (Smith & Simmons 2004) and every
-    observation of positive probability.
+
+@jax.jit
+def _sawtooth_drop(X, big, inv, gain):
+    """min over sawtooth points of phi gain at X `[q, S]` (<= 0; the sawtooth is X . corners
+    plus it), phi the largest c with c b <= x and `gain` = min(U - b . corners, 0) (0 on
+    unused rows). Dense points: `inv` = 1 / b where b > 0, else 0, and `big` = 0 where b > 0,
+    else inf (unused rows all zero). Sparse points (`big` integer `[m, K]`): their support's
+    states `big` and 1 / b there `inv` (padding: state S, a column of inf, with inv 1; unused
+    rows: state 0 with inv 0)."""
+    if jnp.issubdtype(big.dtype, jnp.integer):
+        Xp = jnp.concatenate([X, jnp.full((X.shape[0], 1), jnp.inf, X.dtype)], axis=1)
+        phi = jnp.full((X.shape[0], big.shape[0]), jnp.inf, X.dtype)
+        for j in range(big.shape[1]):  # K gathers of [q, m]
+            phi = jnp.minimum(phi, Xp[:, big[:, j]] * inv[None, :, j])
+    else:
+        phi = (X[:, None, :] * inv[None] + big[None]).min(axis=-1)
+    return jnp.minimum(0.0, (phi * gain[None]).min(axis=1))
+
+
+def _grown(arr, size):
+    """`arr` with room for `size` rows (capacity doubled from `_PAD` * 2, rows past the old
+    ones zero)."""
+    if size <= arr.shape[0]:
+        return arr
+    cap = max(2 * _PAD, arr.shape[0])
+    while cap < size:
+        cap *= 2
+    out = np.zeros((cap,) + arr.shape[1:], arr.dtype)
+    out[:arr.shape[0]] = arr
+    return out
+
+
+class _Points:
+    """Sawtooth points (beliefs `P[:m]`, upper values `U[:m]`) in the kernel's layout."""
+
+    def __init__(self, S, width):
+        self.m, self.S, self.width = 0, S, width  # width: states per row, S if dense
+        self.P, self.U, self.gain = np.zeros((0, S)), np.zeros(0), np.zeros(0)
+        dtype = np.float64 if width == S else np.int32
+        self.inv, self.big = np.zeros((0, width)), np.zeros((0, width), dtype)
+
+    def add(self, b, u, gain):
+        m, S = self.m, self.S
+        for name in ("P", "U", "gain", "inv", "big"):
+            setattr(self, name, _grown(getattr(self, name), m + 1))
+        self.P[m], self.U[m], self.gain[m] = b, u, gain
+        pos = b > 0
+        if self.width == S:
+            self.inv[m] = np.where(pos, 1.0 / np.where(pos, b, 1.0), 0.0)
+            self.big[m] = np.where(pos, 0.0, np.inf)
+        else:
+            sup = np.flatnonzero(pos)
+            if sup.size > self.width:  # wider rows; the used ones padded with state S, inv 1
+                width = self.width
+                while width < sup.size:
+                    width *= 2
+                inv, big = np.zeros((self.P.shape[0], width)), np.zeros((self.P.shape[0], width),
+                                                                         np.int32)
+                inv[:m], big[:m] = 1.0, S
+                inv[:m, :self.width], big[:m, :self.width] = self.inv[:m], self.big[:m]
+                self.width, self.inv, self.big = width, inv, big
+            self.inv[m], self.big[m] = 1.0, S
+            self.inv[m, :sup.size], self.big[m, :sup.size] = 1.0 / b[sup], sup
+        self.m = m + 1
+
+    def drop(self, X):
+        """min over the points of phi gain at X `[q, S]` (host side, through the P rows)."""
+        if not self.m:
+            return np.zeros(X.shape[0])
+        P = self.P[:self.m]
+        ratio = np.where(P[None] > 0, X[:, None, :] / np.where(P > 0, P, 1.0)[None], np.inf)
+        return (ratio.min(axis=-1) * self.gain[:self.m]).min(axis=1)
+
+    def device(self):
+        cap = max(self.P.shape[0], 1)
+        return tuple(jnp.asarray(_grown(x, cap)) for x in (self.big, self.inv, self.gain))
+
+
+class _Level:
+    """The bounds with k steps to go (float64, host side, with a device copy for the kernel).
+
+    Lower: plans `G[:n]` (their exact alpha vectors) with their actions and their children
+    (plans of level k - 1, one per observation). Upper: sawtooth points with their values and
+    the corner values `c`, capped by the fast informed bound `Q` `[S, A]`; every stored value
+    is a valid upper bound, so any interpolation of them is one too. Points whose support has
+    at most S / `_SPARSE_SHARE` states are kept by their support (the kernel's cost goes with
+    the support), the others densely.
     """
-    heap, count, added = [], 0, 0
-    for x in roots:
-        heapq.heappush(heap, (-float(bounds.upper(horizon, x[None], sawtooth)[0]
-                                     - bounds.lower(horizon, x[None])[0]), count, horizon, x))
-        count += 1
-    expansions = 0
-    while heap and added < budget and expansions < 20 * budget:
-        neg_gap, _, k, x = heapq.heappop(heap)
-        if -neg_gap <= min_gap:
-            break
-        added += _add_unique(kept, [x / x.sum()])
-        expansions += 1
-        if k == 1:
-            continue
-        # [A, O, S] unnormalised successors
-        tau = np.einsum("s,ast->at", x, T)[:, None, :] * E3.transpose(0, 2, 1)
-        live = tau.sum(axis=-1) > 0
-        up = np.zeros(live.shape)
-        up[live] = bounds.upper(k - 1, tau[live], sawtooth)
-        a = int(np.argmax(np.einsum("s,sa->a", x, R) + discount * up.sum(axis=1)))
-        kids = discount * tau[a][live[a]]
-        gaps = discount * up[a][live[a]] - bounds.lower(k - 1, kids)
-        for g, y in zip(gaps, kids):
-            if g > min_gap:
-                heapq.heappush(heap, (-float(g), count, k - 1, y))
-                count += 1
-    return added
 
+    def __init__(self, Q, num_obs):
+        S = Q.shape[0]
+        self.Q, self.c = Q, Q.max(axis=1).copy()
+        self.n = 0
+        self.G, self.act = np.zeros((0, S)), np.zeros(0, np.int64)
+        self.kid = np.zeros((0, num_obs), np.int64)
+        self.groups = (_Points(S, min(4, S)), _Points(S, S))  # sparse, dense
+        self.max_support = S // _SPARSE_SHARE
+        self.visited = []  # beliefs backed up at this level by the search
+        self._dev = None
+
+    @property
+    def m(self) -> int:
+        return sum(g.m for g in self.groups)
+
+    def add_plan(self, alpha, action, kids) -> int:
+        n = self.n
+        self.G, self.act, self.kid = (_grown(x, n + 1) for x in (self.G, self.act, self.kid))
+        self.G[n], self.act[n], self.kid[n] = alpha, action, kids
+        self.n, self._dev = n + 1, None
+        return n
+
+    def set_corners(self, corners):
+        self.c = np.minimum(self.c, corners)
+        for g in self.groups:
+            g.gain[:g.m] = np.minimum(g.U[:g.m] - np.einsum("ms,s->m", g.P[:g.m], self.c), 0.0)
+        self._dev = None
+
+    def add_point(self, b, u):
+        """Store the upper value u at the belief b; returns "corner" (a corner value went
+        down), the group and row of a new sawtooth point, or None (no improvement)."""
+        if b.max() >= 1.0 - 1e-9:  # a corner: its value enters every interpolation
+            s = int(b.argmax())
+            if u < self.c[s]:
+                self.set_corners(np.where(np.arange(b.size) == s, u, np.inf))
+                return "corner"
+            return None
+        gain = u - b @ self.c
+        if gain >= 0 or u >= self.upper_np(b) - 1e-12 * max(1.0, abs(u)):
+            return None
+        g = self.groups[int(np.count_nonzero(b) > self.max_support)]
+        g.add(b, u, gain)
+        self._dev = None
+        return g, g.m - 1
+
+    def upper_np(self, b):
+        """The upper bound at one belief (host side)."""
+        base = float(b @ self.c)
+        drop = min(float(g.drop(b[None])[0]) for g in self.groups)
+        return min(float(np.einsum("s,sa->a", b, self.Q).max()), base + min(0.0, drop))
+
+    def point_upper(self, X, added):
+        """The sawtooth through the corners and the point `added` alone at X `[q, S]`."""
+        g, i = added
+        P = g.P[i]
+        ratio = np.where(P > 0, X / np.where(P > 0, P, 1.0), np.inf).min(axis=1)
+        return np.einsum("qs,s->q", X, self.c) + np.minimum(0.0, ratio * g.gain[i])
+
+    def values(self, X):
+        """(upper, lower, best plan index) at X `[q, S]` (jitted kernels)."""
+        if self._dev is None:
+            self._dev = (jnp.asarray(_grown(self.G, max(self.G.shape[0], 1))),
+                         [g.device() if g.m else None for g in self.groups])
+        G, groups = self._dev
+        Xd = jnp.asarray(X)
+        lo, idx = _best_plans(Xd, G, self.n)
+        drop = np.zeros(X.shape[0])
+        for dev in groups:
+            if dev is not None:
+                drop = np.minimum(drop, np.asarray(_sawtooth_drop(Xd, *dev)))
+        up = np.minimum(np.einsum("qs,s->q", X, self.c) + drop,
+                        np.einsum("qs,sa->qa", X, self.Q).max(axis=1))
+        return up, np.asarray(lo), np.asarray(idx)
+
+
+class _HSVI:
+    """Finite-horizon HSVI (Smith & Simmons 2004, 2005) with one `_Level` per number of steps
+    to go and local updates along each trial.
+
+    A trial starts at the root (b0, or the first-observation posterior with the largest
+    probability-weighted excess gap) and descends, at each belief, along the action greedy
+    for the upper bound and the observation with the largest P(o) (gap - threshold), while
+    the gap exceeds the depth's threshold (eps / discount^t). It then backs up, in reverse
+    order, each belief of the trial: a new plan for the lower bound (its children the best
+    plans at the successors) and a new sawtooth point for the upper bound. Only the one plan
+    and point added at the level below since the descent change a belief's successor values,
+    so the ascent updates them incrementally.
+    """
+
+    def __init__(self, T, E3, R, discount, Q, sawtooth):
+        self.T, self.E3, self.R, self.discount = T, E3, R, discount
+        self.E3t = E3.transpose(0, 2, 1)  # [A, O, S]
+        self.A, self.O = T.shape[0], E3.shape[-1]
+        self.sawtooth = sawtooth
+        self.levels = [None] + [_Level(Q[k], self.O) for k in range(Q.shape[0])]
+
+    def seed(self, B, sets, Us):
+        """Levels from the backups over the seed set B: its plans (exact vectors recomputed
+        in float64 from the actions and children) and its upper values."""
+        R, prev = self.R, None
+        for k, (_, acts, kids) in enumerate(sets, start=1):
+            lev = self.levels[k]
+            if k == 1:  # and every one-step plan: the level-1 bounds are exact
+                acts = np.concatenate([acts, np.arange(self.A)])
+                alphas, kids = R.T[acts], np.zeros((acts.size, self.O), np.int64)
+            else:
+                w = np.einsum("jso,jos->js", self.E3[acts], prev[kids])
+                alphas = R.T[acts] + self.discount * np.einsum("jst,jt->js", self.T[acts], w)
+            for alpha, a, ch in zip(alphas, acts, kids):
+                lev.add_plan(alpha, a, ch)
+            if k > 1 and self.sawtooth:
+                lev.set_corners(_corner_values(B, Us[k - 1], lev.Q.max(axis=1), np))
+                for b, u in zip(B, Us[k - 1]):
+                    lev.add_point(b, u)
+            prev = alphas
+
+    def bounds(self, roots):
+        """(upper, lower) at the root: sums over the unnormalised roots."""
+        up, lo, _ = self.levels[-1].values(roots)
+        return float(up.sum()), float(lo.sum())
+
+    def _node(self, b, k):
+        tau = (np.einsum("s,ast->at", b, self.T)[:, None, :] * self.E3t).reshape(
+            self.A * self.O, -1)
+        up, lo, idx = self.levels[k - 1].values(tau)
+        pr = tau.sum(axis=1)
+        return {"tau": tau, "pr": pr, "live": pr > 0, "up": up.copy(), "lo": lo.copy(),
+                "idx": idx.copy()}
+
+    def _q(self, b, d):
+        r = b @ self.R
+        A, O, g = self.A, self.O, self.discount
+        return r + g * d["up"].reshape(A, O).sum(axis=1), r + g * d["lo"].reshape(A, O).sum(1)
+
+    def _refresh(self, d, k, added):
+        """Successor values after the level below gained `added` = (kind, plan index)."""
+        lev, (kind, j) = self.levels[k - 1], added
+        tau, live = d["tau"], d["live"]
+        if kind == "corner":
+            d["up"][live] = lev.values(tau)[0][live]
+        elif kind is not None:
+            d["up"][live] = np.minimum(d["up"][live], lev.point_upper(tau[live], kind))
+        if j is not None:
+            v = np.einsum("qs,s->q", tau, lev.G[j])
+            better = live & (v > d["lo"])
+            d["lo"][better], d["idx"][better] = v[better], j
+
+    def _update(self, b, k, d):
+        """Back up b at level k; returns (point kind, new plan index or None)."""
+        lev, below = self.levels[k], self.levels[k - 1]
+        qu, ql = self._q(b, d)
+        a = int(ql.argmax())
+        kids = d["idx"].reshape(self.A, self.O)[a]
+        w = (self.E3[a] * below.G[kids].T).sum(axis=1)
+        alpha = self.R[:, a] + self.discount * np.einsum("st,t->s", self.T[a], w)
+        j = None
+        value = float(b @ alpha)
+        if value > np.einsum("ns,s->n", lev.G[:lev.n], b).max() + 1e-12 * max(1.0, abs(value)):
+            j = lev.add_plan(alpha, a, kids)
+        kind = None
+        if self.sawtooth:
+            kind = lev.add_point(b, min(float(np.einsum("s,sa->a", b, lev.Q).max()),
+                                        float(qu.max())))
+        lev.visited.append(b)
+        return kind, j
+
+    def trial(self, roots, eps) -> int:
+        """One trial with gap target eps at the root; returns the number of beliefs backed up
+        (0: no root belief's gap exceeds its threshold)."""
+        up, lo, _ = self.levels[-1].values(roots)
+        pr = roots.sum(axis=1)
+        excess = (up - lo) - pr * eps
+        i = int(excess.argmax())
+        if excess[i] <= 0:
+            return 0
+        b, k, thr = roots[i] / pr[i], len(self.levels) - 1, eps
+        path = []
+        while k >= 2:
+            d = self._node(b, k)
+            a = int(self._q(b, d)[0].argmax())
+            path.append((b, k, d))
+            if k == 2 or self.discount == 0:  # the level-1 bounds are exact
+                break
+            thr = thr / self.discount
+            sl = slice(a * self.O, (a + 1) * self.O)
+            excess = np.where(d["live"][sl], d["up"][sl] - d["lo"][sl] - d["pr"][sl] * thr,
+                              -np.inf)
+            o = int(excess.argmax())
+            if excess[o] <= 0:
+                break
+            b, k = d["tau"][sl][o] / d["pr"][sl][o], k - 1
+        added = None
+        for b, k, d in reversed(path):
+            if added is not None:
+                self._refresh(d, k, added)
+            added = self._update(b, k, d)
+        return len(path)
+
+    def sets(self):
+        """`[Gamma_1..Gamma_H]` as (vectors, actions, children) for `_alpha_policy_from_sets`."""
+        out = []
+        for k, lev in enumerate(self.levels[1:], start=1):
+            kids = lev.kid[:lev.n] if k > 1 else np.zeros((lev.n, 0), np.int64)
+            out.append((lev.G[:lev.n].copy(), lev.act[:lev.n].copy(), kids.copy()))
+        return out
+
+
+def _unique_rows(X, tol: float = DEDUP_TOL) -> np.ndarray:
+    """The rows of X, in order, less those within L1 distance `tol` of a kept row (rows are
+    visited in the order of a projection w . x with weights w in [1, 2], and only rows whose
+    projections are within 2 tol >= |w . (x - y)| are compared)."""
+    p = np.einsum("ns,s->n", X, np.linspace(1.0, 2.0, X.shape[1]))
+    kept = []  # in increasing projection
+    for i in np.argsort(p, kind="stable"):
+        j = len(kept) - 1
+        while j >= 0 and p[kept[j]] >= p[i] - 2 * tol:
+            if np.abs(X[kept[j]] - X[i]).sum() < tol:
+                break
+            j -= 1
+        else:
+            kept.append(i)
+    return X[np.sort(np.array(kept, np.int64))]
 
 def _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, dtype):
     """The jitted backups over B padded (with copies of B[0]) to a multiple of `_PAD` rows."""
@@ -291,19 +549,99 @@ def _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, dtype):
     return Bp, sets, Gs, Us
 
 
+def _root_upper(Bp, Us, Qfib, roots, sawtooth: bool) -> float:
+    """The upper bound at the (unnormalised) roots from the backups' values at Bp."""
+    Q, U = np.asarray(Qfib[-1], np.float64), np.asarray(Us[-1], np.float64)
+    up = np.einsum("ms,sa->ma", roots, Q).max(axis=1)
+    if sawtooth:
+        corners = _corner_values(Bp, U, Q.max(axis=1), np)
+        up = np.minimum(up, _sawtooth(roots, Bp, U, corners, np))
+    return float(up.sum())
+
+
+def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
+          num_beliefs: int, sawtooth: bool, gap_tol: float, max_beliefs: int,
+          search_rounds: int):
+    """The search=True path of `point_based` (float64 throughout: call it under x64)."""
+    T, E3, E1, R, b0 = _arrays(pomdp)
+    Tn, E3n, E1n, Rn, b0n = _np_arrays(pomdp)
+    Qfib = _fib_q(T, E3, R, discount, horizon)
+    roots = _roots(b0n, E1n, convention)
+    fib0 = float((roots @ np.asarray(Qfib[-1], np.float64)).max(axis=1).sum())
+    key, k_seed = jax.random.split(key)
+    rng = streams(k_seed, ("beliefs", "expansion"))  # one stream per draw, never shared
+    B = _gather_beliefs(rng["beliefs"], pomdp, horizon, num_beliefs, convention, Qfib)
+    n = B.shape[0]
+    _, sets, _, Us = _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, T.dtype)
+    search = _HSVI(Tn, E3n, Rn, discount, np.asarray(Qfib, np.float64), sawtooth)
+    search.seed(B, [(G[:n], a[:n], c[:n]) for G, a, c in sets],
+                np.asarray(Us, np.float64)[:, :n])
+    # the roots padded with zero rows to the successors' count: one kernel shape per level size
+    padded = np.zeros((max(roots.shape[0], search.A * search.O), roots.shape[1]))
+    padded[:roots.shape[0]] = roots
+    history, trials = [], 0
+
+    def record():
+        policy, _ = _alpha_policy_from_sets(search.sets(), b0n, E1n, convention)
+        value = evaluate_graph(pomdp, policy, discount=discount)  # exact, float64
+        upper = search.bounds(padded)[0]
+        upper = min(upper, history[-1][1]) if history else upper  # each one is valid
+        size = n + max(len(lev.visited) for lev in search.levels[1:])
+        history.append((value, upper, size))
+        return policy, value, upper, size
+
+    policy, value, upper, size = record()
+    for _ in range(search_rounds if horizon > 1 else 0):
+        stalled = False
+        for _ in range(num_beliefs):  # a round: up to num_beliefs trials
+            up, lo = search.bounds(padded)
+            if up - lo <= gap_tol * abs(up) or size >= max_beliefs:
+                break
+            if search.trial(padded, _EPS_SHARE * gap_tol * max(abs(up), 1e-12)) == 0:
+                stalled = True  # no root belief's gap is above its threshold
+                break
+            trials += 1
+            size = n + max(len(lev.visited) for lev in search.levels[1:])
+        policy, value, upper, size = record()
+        if stalled or upper - value <= gap_tol * abs(upper) or size >= max_beliefs:
+            break
+    if upper < value - 1e-6 * max(1.0, abs(value)):  # both are exact bounds: a bug, not noise
+        raise RuntimeError(f"point-based upper bound {upper} is below the exact value {value} "
+                           f"of the returned plan")
+    upper = max(upper, value)  # float rounding only
+    per_depth = [np.concatenate([B] + ([np.array(lev.visited)] if lev.visited else []))
+                 for lev in search.levels[:0:-1]]  # depth 0 (H steps to go) first
+    beliefs = _unique_rows(np.concatenate(per_depth))
+    info = {"num_beliefs": int(beliefs.shape[0]), "beliefs": beliefs,
+            "beliefs_per_depth": [int(x.shape[0]) for x in per_depth],
+            "rounds": len(history), "trials": trials, "history": history,
+            "relative_gap": (upper - value) / max(abs(upper), 1e-12),
+            "num_distinct_plans": [int(np.unique(np.column_stack([a, c]), axis=0).shape[0])
+                                   for _, a, c in search.sets()],
+            "fast_informed_bound": fib0}
+    return policy, value, upper, info
+
+
 def point_based(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
                 num_beliefs: int, sawtooth: bool, rounds: int, search: bool = True,
                 gap_tol: float = 0.01, max_beliefs: int = 2048, search_rounds: int = 30):
     """Point-based planning; returns (policy, exact value, upper bound at b0, info).
 
-    search=True: seed the set with `num_beliefs` beliefs, then up to `search_rounds` rounds of
-    forward search and backups until the relative gap at b0 is below `gap_tol` or the set holds
-    `max_beliefs` beliefs. search=False: `rounds` rounds of PBVI over a simulated set, each
-    round adding beliefs visited by the previous round's policy. `info["beliefs"]` is the final
-    belief set `[n, S]` (float64, no duplicates).
+    search=True: seed the levels with the backups over `num_beliefs` beliefs, then up to
+    `search_rounds` rounds of up to `num_beliefs` HSVI trials each (float64), until the
+    relative gap at b0 is at most `gap_tol` or one depth holds `max_beliefs` beliefs (the seed
+    set and the beliefs its trials backed up). search=False: `rounds` rounds of PBVI over a
+    simulated set, each round adding beliefs visited by the previous round's policy.
+    `info["beliefs"]` is the final belief set `[n, S]` (float64, no duplicates; with search,
+    the union over the depths, whose sizes are `info["beliefs_per_depth"]`).
     """
+    if search:
+        with jax.enable_x64(True):
+            return _hsvi(key, pomdp, horizon, discount, convention, num_beliefs=num_beliefs,
+                         sawtooth=sawtooth, gap_tol=gap_tol, max_beliefs=max_beliefs,
+                         search_rounds=search_rounds)
     T, E3, E1, R, b0 = _arrays(pomdp)
-    Tn, E3n, E1n, Rn, b0n = _np_arrays(pomdp)
+    _, _, E1n, _, b0n = _np_arrays(pomdp)
     dtype = T.dtype
     Qfib = _fib_q(T, E3, R, discount, horizon)
     roots = _roots(b0n, E1n, convention)
@@ -312,34 +650,21 @@ def point_based(key, pomdp: POMDP, horizon: int, discount: float, convention: st
     key, k_seed = jax.random.split(key)
     rng = streams(k_seed, ("beliefs", "expansion"))  # one stream per draw, never shared
     B = _gather_beliefs(rng["beliefs"], pomdp, horizon, num_beliefs, convention, Qfib)
-    num_runs = search_rounds + 1 if search else rounds
-    for r in range(num_runs):
-        if not search and r > 0:  # a fresh simulated set plus the last policy's visits
+    for r in range(rounds):
+        if r > 0:  # a fresh simulated set plus the last policy's visits
             key, k_r = jax.random.split(key)
             rng = streams(k_r, ("beliefs", "expansion"))
             B = _gather_beliefs(rng["beliefs"], pomdp, horizon, num_beliefs, convention, Qfib,
                                 extra)
-        Bp, sets, Gs, Us = _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, dtype)
+        Bp, sets, _, Us = _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, dtype)
         policy, _ = _alpha_policy_from_sets(sets, b0n, E1n, convention)
         value = evaluate_graph(pomdp, policy, discount=discount)  # exact, float64
-        bounds = _Bounds(Bp, Gs, Us, Qfib)
-        upper = float(bounds.upper(horizon, roots, sawtooth and horizon > 1).sum())
+        upper = _root_upper(Bp, Us, Qfib, roots, sawtooth and horizon > 1)
         if best is None or value > best[1]:
             best = (policy, value, sets)
         upper = min(upper, history[-1][1]) if history else upper  # each round's is valid
         history.append((best[1], upper, B.shape[0]))
-        gap = (upper - best[1]) / max(abs(upper), 1e-12)
-        if r + 1 == num_runs or (search and (gap <= gap_tol or B.shape[0] >= max_beliefs)):
-            break
-        if search:
-            kept = list(B)
-            added = _search(bounds, Tn, E3n, Rn, roots, horizon, discount, kept,
-                            budget=min(max(num_beliefs, B.shape[0]) // 2, max_beliefs - B.shape[0]),
-                            sawtooth=sawtooth, min_gap=1e-12 * max(abs(upper), 1.0))
-            if added == 0:
-                break
-            B = np.array(kept)
-        else:
+        if r + 1 < rounds:
             extra = _policy_beliefs(pomdp, policy, rng["expansion"], num_beliefs // 2)
     policy, value, sets = best
     upper = history[-1][1]
