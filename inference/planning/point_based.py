@@ -39,6 +39,8 @@ DEDUP_TOL = 1e-9  # two beliefs closer than this in L1 are one point of the beli
 _PAD = 32  # the backups see the set padded to a multiple of this (few compilations)
 _CACHE_BYTES = 2**29  # largest cache of sawtooth ratios the backups keep
 _EPS_SHARE = 0.5  # a trial's gap target at b0: this share of gap_tol |upper|
+_REFRESH_SIZE = 512  # most beliefs in a refresh (all of them at every level)
+_REFRESH_GAIN = 0.5  # refresh again while one gains this share of the round's trials
 _SPARSE_SHARE = 3  # sparse sawtooth points when S >= this times their support
 
 
@@ -407,26 +409,29 @@ class _HSVI:
         self.A, self.O = T.shape[0], E3.shape[-1]
         self.sawtooth = sawtooth
         self.levels = [None] + [_Level(Q[k], self.O) for k in range(Q.shape[0])]
+        self.recent = []  # every belief backed up by a trial, in order ([1, S] rows)
 
-    def seed(self, B, sets, Us):
-        """Levels from the backups over the seed set B: its plans (exact vectors recomputed
-        in float64 from the actions and children) and its upper values."""
-        R, prev = self.R, None
+    def merge(self, B, sets, Us):
+        """Add the results of the backups over the belief set B: their plans (exact vectors
+        recomputed in float64 from the actions and children) and their upper values."""
+        R, prev, offset = self.R, None, 0
         for k, (_, acts, kids) in enumerate(sets, start=1):
             lev = self.levels[k]
+            start = lev.n
             if k == 1:  # and every one-step plan: the level-1 bounds are exact
                 acts = np.concatenate([acts, np.arange(self.A)])
                 alphas, kids = R.T[acts], np.zeros((acts.size, self.O), np.int64)
             else:
                 w = np.einsum("jso,jos->js", self.E3[acts], prev[kids])
                 alphas = R.T[acts] + self.discount * np.einsum("jst,jt->js", self.T[acts], w)
+                kids = kids + offset
             for alpha, a, ch in zip(alphas, acts, kids):
                 lev.add_plan(alpha, a, ch)
             if k > 1 and self.sawtooth:
                 lev.set_corners(_corner_values(B, Us[k - 1], lev.Q.max(axis=1), np))
                 for b, u in zip(B, Us[k - 1]):
                     lev.add_point(b, u)
-            prev = alphas
+            prev, offset = alphas, start
 
     def bounds(self, roots):
         """(upper, lower) at the root: sums over the unnormalised roots."""
@@ -476,6 +481,7 @@ class _HSVI:
             kind = lev.add_point(b, min(float(np.einsum("s,sa->a", b, lev.Q).max()),
                                         float(qu.max())))
         lev.visited.append(b)
+        self.recent.append(b[None])
         return kind, j
 
     def trial(self, roots, eps) -> int:
@@ -574,7 +580,7 @@ def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
     n = B.shape[0]
     _, sets, _, Us = _backups(T, E3, R, B, Qfib, discount, horizon, sawtooth, T.dtype)
     search = _HSVI(Tn, E3n, Rn, discount, np.asarray(Qfib, np.float64), sawtooth)
-    search.seed(B, [(G[:n], a[:n], c[:n]) for G, a, c in sets],
+    search.merge(B, [(G[:n], a[:n], c[:n]) for G, a, c in sets],
                 np.asarray(Us, np.float64)[:, :n])
     # the roots padded with zero rows to the successors' count: one kernel shape per level size
     padded = np.zeros((max(roots.shape[0], search.A * search.O), roots.shape[1]))
@@ -591,8 +597,12 @@ def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
         return policy, value, upper, size
 
     policy, value, upper, size = record()
+    corners = np.eye(pomdp.num_states)[reachable_states(pomdp, horizon)]
+    refresh, pooled = sawtooth, []
     for _ in range(search_rounds if horizon > 1 else 0):
-        stalled = False
+        stalled, start = False, len(search.recent)
+        up, lo = search.bounds(padded)
+        gap0 = up - lo
         for _ in range(num_beliefs):  # a round: up to num_beliefs trials
             up, lo = search.bounds(padded)
             if up - lo <= gap_tol * abs(up) or size >= max_beliefs:
@@ -602,6 +612,20 @@ def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
                 break
             trials += 1
             size = n + max(len(lev.visited) for lev in search.levels[1:])
+        up, lo = search.bounds(padded)
+        if refresh and not stalled and up - lo > gap_tol * abs(up):
+            # one backup over the corners and this round's beliefs at every level, merged in
+            recent = search.recent[start:]
+            pool = _unique_rows(np.concatenate([corners] + recent[::-1]))[:_REFRESH_SIZE]
+            _, pool_sets, _, pool_us = _backups(T, E3, R, pool, Qfib, discount, horizon,
+                                                sawtooth, T.dtype)
+            p = pool.shape[0]
+            search.merge(pool, [(G[:p], a[:p], c[:p]) for G, a, c in pool_sets],
+                         np.asarray(pool_us, np.float64)[:, :p])
+            pooled.append(pool)
+            new_up, new_lo = search.bounds(padded)
+            gain_trials, gain_refresh = gap0 - (up - lo), (up - lo) - (new_up - new_lo)
+            refresh = gain_refresh >= _REFRESH_GAIN * gain_trials
         policy, value, upper, size = record()
         if stalled or upper - value <= gap_tol * abs(upper) or size >= max_beliefs:
             break
@@ -611,10 +635,11 @@ def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
     upper = max(upper, value)  # float rounding only
     per_depth = [np.concatenate([B] + ([np.array(lev.visited)] if lev.visited else []))
                  for lev in search.levels[:0:-1]]  # depth 0 (H steps to go) first
-    beliefs = _unique_rows(np.concatenate(per_depth))
+    beliefs = _unique_rows(np.concatenate(per_depth + pooled))
     info = {"num_beliefs": int(beliefs.shape[0]), "beliefs": beliefs,
             "beliefs_per_depth": [int(x.shape[0]) for x in per_depth],
             "rounds": len(history), "trials": trials, "history": history,
+            "refreshes": [int(x.shape[0]) for x in pooled],
             "relative_gap": (upper - value) / max(abs(upper), 1e-12),
             "num_distinct_plans": [int(np.unique(np.column_stack([a, c]), axis=0).shape[0])
                                    for _, a, c in search.sets()],
