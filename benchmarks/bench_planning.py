@@ -1,10 +1,14 @@
 """Planning benchmarks: exact DP on Tiger (H = 1..10), the point-based backups on a fixed
 belief set (`search=False`: simulated beliefs and the corners) on a random 60-state,
-60-observation, 3-action POMDP (H = 5, 10, 20; with the default bound-guided search, H = 5 with
-128 seed beliefs took 12 minutes on the shared 2-core CPU and stopped at a 5.9% gap), and the
-point-based solver's old settings (random belief set, `search=False`) against the bound-guided
-search on the testbed's true driver model (H = 8; behaviour observed through an identity and a
-noisy confusion matrix) and on the 60-state grid `grid_pomdp` (H = 10).
+60-observation, 3-action POMDP (H = 5, 10, 20; with the former bound-guided search, before
+HSVI's local updates, H = 5 with 128 seed beliefs took 12 minutes on the shared 2-core CPU and
+stopped at a 5.9% gap), and the point-based solver's old settings (random belief set,
+`search=False`) against the search (HSVI with per-depth levels) on the testbed's true driver
+model (H = 8; behaviour observed through an identity and a noisy confusion matrix) and on the
+60-state grid `grid_pomdp` (H = 10; `max_beliefs` caps each depth's set). On the shared
+2-core CPU (loaded), 128 seed beliefs: the grid closes to a 1.00% gap in about 33 s (742
+trials; the former search: 5.30% after 55 s with 1024 beliefs), the noisy driver model to
+0.99% in about 40 s (the former search: 0.88% in 46 s).
 
 Prints seconds, alpha-vector counts and the gap between the point-based bounds; the baseline
 measured in the same run is the fast informed bound alone (its time and its gap), so the
@@ -152,7 +156,7 @@ def main(argv=None):
     tiger_runs = bench_tiger(6 if quick else 10)
     num_beliefs = 128 if quick else 256
     pb_runs = bench_point_based((5,) if quick else (5, 10, 20), num_beliefs)
-    search_runs = bench_search(128, 512 if quick else 1024)
+    search_runs = bench_search(128, 512 if quick else 2048)
     common.write_result("bench_planning", table_rows(tiger_runs, pb_runs, num_beliefs,
                                                      search_runs),
                         quick=quick, cmd=common.command("benchmarks.bench_planning", argv),

@@ -125,3 +125,49 @@ def test_bad_sizes_and_grid_cells_are_refused():
         grid_pomdp(goal=(1, 10))
     with pytest.raises(ValueError, match="also a penalty cell"):
         grid_pomdp(goal=(1, 3))
+
+
+@pytest.mark.parametrize("case", range(3))
+def test_hsvi_trials_and_refreshes_keep_the_bounds(case, x64):
+    """With a gap target the seed cannot meet, the search runs its trials (local updates) and
+    refreshes (backups merged into every level) and still brackets the exact optimum."""
+    m, H, discount = [(tiger(), 5, 1.0),
+                      (random_pomdp(np.random.default_rng(6), 5, 3, 3, True), 5, 0.95),
+                      (random_pomdp(np.random.default_rng(7), 6, 2, 3, False), 6, 1.0)][case]
+    exact = optimal_value(m, H, discount)
+    plan = optimal_policy(m, H, "point_based", discount=discount, num_beliefs=4, gap_tol=1e-9,
+                          search_rounds=3)
+    assert plan.info["trials"] > 0 and plan.info["refreshes"]
+    tol = 1e-9 * max(1.0, abs(exact))
+    assert plan.value <= exact + tol <= plan.upper + 2 * tol, (plan.value, exact, plan.upper)
+    assert abs(evaluate_graph(m, plan.policy, discount=discount) - plan.value) < 1e-9
+    assert plan.info["num_beliefs"] == plan.info["beliefs"].shape[0]
+
+
+def test_sparse_and_dense_sawtooth_points_agree(x64):
+    """The level's kernels (points by their support, and dense ones) give the sawtooth of all
+    its points, capped by the fast informed bound."""
+    from inference.planning.bounds import _sawtooth
+    from inference.planning.point_based import _Level
+
+    rng = np.random.default_rng(0)
+    S, A = 12, 3
+    Q = rng.uniform(1.0, 2.0, (S, A))
+    level = _Level(Q, 2)
+    level.add_plan(rng.normal(size=S), 0, np.zeros(2, np.int64))
+    points, values = [], []
+    for size in (2, 3, 4, 8, 12, 3, 9):  # S // 3 = 4: the first three are kept sparse
+        b = np.zeros(S)
+        b[rng.choice(S, size, replace=False)] = rng.dirichlet(np.ones(size))
+        u = 0.5 * float(b @ Q.max(axis=1))
+        assert level.add_point(b, u) is not None
+        points.append(b)
+        values.append(u)
+    assert [g.m for g in level.groups] == [4, 3]
+    X = rng.random((5, S)) * (rng.random((5, S)) < 0.7)
+    X[0] = points[1]  # at a point: its value
+    want = np.minimum(_sawtooth(X, np.array(points), np.array(values), level.c, np),
+                      (X @ Q).max(axis=1))
+    np.testing.assert_allclose(level.values(X)[0], want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(level.values(X[:1])[0][0], values[1], rtol=1e-12)
+    np.testing.assert_allclose([level.upper_np(x) for x in X], want, rtol=1e-12, atol=1e-12)

@@ -1,22 +1,30 @@
-"""Point-based solver: backups over a belief set grown by bound-guided forward search, with the
-fast informed bound refined by sawtooth interpolation as the upper bound.
+"""Point-based solver: finite-horizon HSVI over per-depth belief sets, with the fast informed
+bound refined by sawtooth interpolation as the upper bound.
 
-The belief set always holds b0, the first-observation posteriors (observe-first), the corner
-of every state reachable from b0 within the horizon, and beliefs of simulated episodes; it
-holds no two beliefs closer than `DEDUP_TOL` in L1. It then grows as in HSVI (Smith & Simmons,
+Seed: jitted PBVI backups over a set of b0, the first-observation posteriors (observe-first),
+the corner of every state reachable from b0 within the horizon, and beliefs of simulated
+episodes (no two closer than `DEDUP_TOL` in L1), which give every level (k steps to go) its
+first plans and sawtooth points. Search (search=True), as in HSVI (Smith & Simmons,
 "Heuristic search value iteration for POMDPs", UAI 2004; "Point-based POMDP algorithms:
-improved analysis and implementation", UAI 2005): from b0, act greedily for the upper bound and
-follow the observations with the largest probability-weighted gap between the bounds. Here the
-search is best-first over that weighted gap with the bounds of the last backups, and the
-(jitted) backups are then re-run over the grown set, until the relative gap at b0 is below
-`gap_tol` or a budget is spent.
+improved analysis and implementation", UAI 2005), with one level per depth: each trial
+descends from b0 along the action greedy for the upper bound and the observation with the
+largest P(o) (gap - threshold), successors of probability zero skipped, then backs up only
+the beliefs of its path, deepest first: a new plan at that depth's level for the lower bound
+and a new sawtooth point for the upper one. A belief's successor bounds (one jitted kernel
+call per belief) are updated incrementally on the way up. After each round of trials, while
+it pays off, a refresh runs the jitted backups over the corners and the round's beliefs at
+every level and merges the results into the levels (beliefs of one depth then help at
+others; worth it where observations branch widely, as in the driver model). Rounds stop when
+the relative gap at b0 is at most `gap_tol` or a budget is spent. The kernels run in float64
+(under `jax.enable_x64`); sawtooth points with a small support are kept by their support.
 
-The returned plans carry actions and child pointers, so the policy's value is exact (a lower
-bound on the optimum). Host-side belief simulation draws from named numpy streams of the key
-(`models.rng.streams`): "beliefs" for the belief set, "expansion" for the policy's visits; the
-search itself is deterministic.
+Every stored upper value is a valid bound (a backup of valid bounds, capped by the fast
+informed bound), so every interpolation is one too. The plans carry actions and child
+pointers (children at the level below), so the returned policy's value is exact (a lower
+bound on the optimum, `evaluate_graph`). Host-side belief simulation draws from named numpy
+streams of the key (`models.rng.streams`): "beliefs" for the belief set, "expansion" for the
+policy's visits (search=False); the search itself is deterministic.
 """
-
 from __future__ import annotations
 
 from functools import partial
@@ -613,9 +621,9 @@ def _hsvi(key, pomdp: POMDP, horizon: int, discount: float, convention: str, *,
             trials += 1
             size = n + max(len(lev.visited) for lev in search.levels[1:])
         up, lo = search.bounds(padded)
-        if refresh and not stalled and up - lo > gap_tol * abs(up):
+        recent = search.recent[start:]
+        if refresh and recent and not stalled and up - lo > gap_tol * abs(up):
             # one backup over the corners and this round's beliefs at every level, merged in
-            recent = search.recent[start:]
             pool = _unique_rows(np.concatenate([corners] + recent[::-1]))[:_REFRESH_SIZE]
             _, pool_sets, _, pool_us = _backups(T, E3, R, pool, Qfib, discount, horizon,
                                                 sawtooth, T.dtype)
@@ -652,13 +660,14 @@ def point_based(key, pomdp: POMDP, horizon: int, discount: float, convention: st
                 gap_tol: float = 0.01, max_beliefs: int = 2048, search_rounds: int = 30):
     """Point-based planning; returns (policy, exact value, upper bound at b0, info).
 
-    search=True: seed the levels with the backups over `num_beliefs` beliefs, then up to
+    search=True: seed every level with the backups over `num_beliefs` beliefs, then up to
     `search_rounds` rounds of up to `num_beliefs` HSVI trials each (float64), until the
     relative gap at b0 is at most `gap_tol` or one depth holds `max_beliefs` beliefs (the seed
-    set and the beliefs its trials backed up). search=False: `rounds` rounds of PBVI over a
-    simulated set, each round adding beliefs visited by the previous round's policy.
+    set and the beliefs its trials backed up); `info` adds "trials", "beliefs_per_depth" and
+    "refreshes" (the size of each refresh's set). search=False: `rounds` rounds of PBVI over
+    a simulated set, each round adding beliefs visited by the previous round's policy.
     `info["beliefs"]` is the final belief set `[n, S]` (float64, no duplicates; with search,
-    the union over the depths, whose sizes are `info["beliefs_per_depth"]`).
+    the union over the depths and refreshes).
     """
     if search:
         with jax.enable_x64(True):

@@ -1,9 +1,9 @@
 """The solver entry point: `optimal_policy` picks a method and returns a `Plan`.
 
 "enumerate" (every tree, vectorised; tiny problems), "exact" (alpha-vector DP with incremental
-pruning) and "point_based" (PBVI-style backups over a belief set grown by HSVI-style search;
-exact value of the returned policy as a lower bound, fast informed bound refined by sawtooth
-as an upper bound).
+pruning) and "point_based" (finite-horizon HSVI over per-depth belief sets, seeded by PBVI-style
+backups; exact value of the returned policy as a lower bound, fast informed bound refined by
+sawtooth as an upper bound).
 """
 
 from __future__ import annotations
@@ -50,11 +50,13 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
         "pointwise" / "none") or "point_based" (a belief set of at least `num_beliefs`
         beliefs that always holds every reachable corner, simulated beliefs filling the rest;
         `sawtooth` refinement of the fast informed upper bound).
-      search: point-based only. True: grow the belief set by bound-guided forward search
-        (Smith & Simmons 2005) for up to `search_rounds` rounds, until the relative gap
-        (upper - value) / |upper| is at most `gap_tol` or the set holds `max_beliefs`
-        beliefs. False: `rounds` rounds over a simulated set, each adding the beliefs the
-        previous round's policy visits (the solver's former behaviour).
+      search: point-based only. True: after backups over the seed set, HSVI trials with
+        local updates of per-depth bounds (Smith & Simmons 2005), `num_beliefs` trials a
+        round for up to `search_rounds` rounds, until the relative gap
+        (upper - value) / |upper| is at most `gap_tol` or one depth's belief set holds
+        `max_beliefs` beliefs (the seed set and the beliefs its trials backed up). False:
+        `rounds` rounds over a simulated set, each adding the beliefs the previous round's
+        policy visits (the solver's former behaviour).
       key: a jax key or an int seed for the point-based belief set (default: seed 0, i.e.
         `PRNGKey(0)`; same key, same plan). The other methods are deterministic and ignore it.
       max_tree_nodes: a tree is returned when it has at most this many nodes.
@@ -62,8 +64,9 @@ def optimal_policy(pomdp: POMDP, horizon: int, method: str = "exact", *,
     Returns:
       Plan with the exact value of the returned policy (`value`) and an upper bound on the
       optimum (`upper`, equal to `value` for the exact methods). Point-based `info` holds the
-      belief set (`"beliefs"`, `[n, S]`, no duplicates), `"relative_gap"` and the per-round
-      `"history"` of (lower, upper, number of beliefs).
+      belief set (`"beliefs"`, `[n, S]`, no duplicates; with search, the union over the
+      depths, whose sizes are `"beliefs_per_depth"`), `"relative_gap"` and the per-round
+      `"history"` of (lower, upper, number of beliefs; with search, of the largest depth).
     """
     _check_convention(convention)
     if method not in METHODS:
