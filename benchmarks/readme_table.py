@@ -37,6 +37,7 @@ EXPECTED = {
     "bench_bphmm_mixing": "python -m benchmarks.bench_bphmm --mode mixing",
     "bench_observation": "python -m benchmarks.bench_observation",
     "bench_planning": "python -m benchmarks.bench_planning",
+    "bench_exercise": "python -m benchmarks.bench_exercise",
 }
 
 

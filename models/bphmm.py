@@ -82,6 +82,12 @@ class BPHMMConfig:
     Model:
       num_features: truncation L of the beta process (candidate shared behaviours).
       emission: "gaussian" (BP-HMM) or "ar" (BP-AR-HMM, VAR(ar_order) with optional bias).
+      ar_order, ar_bias: the VAR order r, and an intercept per state (default True: behaviours
+        held at different postures need fixed points of their own. Measured without / with
+        it: mean Hamming 0.377 / 0.318 over 3 seeds of generated exercise routines
+        (benchmarks/bench_exercise.py), 0.008-0.009 / 0.000-0.001 on the 3 seeds of the VAR
+        data of bench_bphmm.py --mode mixing, one chain each. Fox et al. 2014 fit without
+        one: ``ar_bias=False``).
       ibp_mass: beta-process mass (expected number of features per sequence ~ mass).
       ibp_concentration: beta-process concentration c; only c = 1 is implemented.
       transition_concentration: gamma, Gamma shape of every transition weight.
@@ -153,7 +159,7 @@ class BPHMMConfig:
     num_features: int = 20
     emission: str = "gaussian"
     ar_order: int = 1
-    ar_bias: bool = False
+    ar_bias: bool = True
     ibp_mass: float = 2.0
     ibp_concentration: float = 1.0
     transition_concentration: float = 1.0

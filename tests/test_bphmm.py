@@ -32,7 +32,8 @@ def test_config_defaults_and_replace():
     cfg = BPHMMConfig()
     assert cfg.num_features == 20 and cfg.emission == "gaussian" and cfg.ibp_concentration == 1
     ar = cfg.replace(emission="ar", ar_order=2, prior_cov_from="fixed", prior_coef_from="zero")
-    assert ar.emission_prior(3).loc.shape == (3, 6)
+    assert ar.ar_bias and ar.emission_prior(3).loc.shape == (3, 7)  # the intercept last
+    assert ar.replace(ar_bias=False).emission_prior(3).loc.shape == (3, 6)
     assert cfg.prior_cov_source == "data" and ar.replace(prior_cov_from="auto").prior_cov_source \
         == "first_differences"
     with pytest.raises(ValueError, match="num_features"):

@@ -168,8 +168,8 @@ def test_config_refuses_bad_sequence_effects():
     with pytest.raises(ValueError, match="sequence_effects"):
         BPHMMConfig(sequence_effects=True)
     with pytest.raises(ValueError, match="ar_bias=True"):
-        BPHMMConfig(emission="ar", sequence_effects=1.0)
-    BPHMMConfig(emission="ar", ar_bias=True, sequence_effects=1.0)
+        BPHMMConfig(emission="ar", ar_bias=False, sequence_effects=1.0)
+    BPHMMConfig(emission="ar", sequence_effects=1.0)  # ar_bias=True by default
 
 
 # --------------------------------------------------------------------------------------------
@@ -328,7 +328,10 @@ def _offset_statistics(values, y):
         jnp.mean(off), jnp.mean(jnp.abs(off)), jnp.log(values["sequence_effects"])])])
 
 
-@pytest.mark.parametrize("emission", ["gaussian", "ar"])
+# The Gaussian variant is in the slow tier (with its long version): its chains are
+# bit-identical to those of the version it passed in the default tier before the VAR offsets
+# came, which share every move's code with it; the default tier keeps the VAR variant.
+@pytest.mark.parametrize("emission", [pytest.param("gaussian", marks=pytest.mark.slow), "ar"])
 def test_geweke_with_sequence_offsets(emission):
     """Every move on, masks, offsets (of the means; of the VAR(1) intercepts) with their
     concentration resampled: the sweep leaves the joint invariant."""
