@@ -121,6 +121,9 @@ def test_pipeline_certificate_states_its_level_and_holds_when_its_sets_do(tiny_p
         assert checks["loss_within_certificate"]
 
 
+# Slow tier (test budget: the default run neared CI's 15 minutes): `make reproduce` runs the
+# experiment at its default scale, and experiments/readme_results.py reads its JSON.
+@pytest.mark.slow
 def test_model_comparison_ranks_variants_with_standard_errors(tmp_path):
     from experiments import model_comparison
 

@@ -115,6 +115,9 @@ def test_same_seed_and_checkpoint_resume(tmp_path):
                   progress_bar=False, checkpoint=ckpt)
 
 
+# Slow tier (test budget: the default run neared CI's 15 minutes); chain_method="vectorized"
+# is an option no experiment uses.
+@pytest.mark.slow
 def test_vectorized_chains_match_sequential_chains():
     """chain_method="vectorized" vmaps the kernel over chains: the same draws as sequential
     chains (discrete sites exactly, continuous ones up to float32 rounding)."""
