@@ -114,6 +114,9 @@ def generate(seed: int, *, num_seq: int = 6, num_behaviours: int = 12, dim: int 
              block: int = 12, person_offset: float = 0.3, return_info: bool = False):
     """Exercise routines (see the module docstring), block-averaged and standardised.
 
+    ``person_offset``: the sd of each person's posture offset (0.0: people differ only in
+    amplitude and tempo, the control that shows what the offsets cost a model without them).
+
     Returns: y float32 [N, T, D], mask bool [N, T] (False past a recording's end), z_true int
     [N, T] (-1 past the end; a block's label is its most frequent frame label); with
     ``return_info`` also {"per_sequence" (exercise sets), "lengths"}.
