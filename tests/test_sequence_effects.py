@@ -74,6 +74,17 @@ def test_integrated_likelihood_is_the_stacked_normal(x64):
                                    rtol=1e-10)
 
 
+def _collapsed(config, y, mask, z):
+    """The sweep's family, prior and posterior of two states given z, and its collapsed log
+    marginal (offsets integrated out)."""
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, y, mask)
+    prior = fam.prior(data, 2)
+    stats, log_norm = fam.state_stats(data.y, data.mask, z, 2)
+    post = fam.posterior(prior, stats)
+    return fam, prior, post, np.asarray(fam.log_marginal(prior, post) + log_norm)
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_collapsed_marginal_by_chib(seed, x64):
     """log p(y | z) = log p(y | theta) + log p(theta) - log p(theta | y) at any theta, with
@@ -82,12 +93,7 @@ def test_collapsed_marginal_by_chib(seed, x64):
     y, mask, z = _problem(seed)
     config = BPHMMConfig(num_features=2, sequence_effects=C, prior_cov_from="fixed",
                          prior_dof=5.0, prior_kappa=0.3)
-    fam = sw.EmissionFamily(config)
-    data = sw.make_data(fam, y, mask)
-    prior = fam.prior(data, 2)
-    stats, log_norm = fam.state_stats(data.y, data.mask, z, 2)
-    post = fam.posterior(prior, stats)
-    collapsed = np.asarray(fam.log_marginal(prior, post) + log_norm)
+    fam, prior, post, collapsed = _collapsed(config, y, mask, z)
     rng = np.random.default_rng(seed + 10)
     for k in range(2):
         for _ in range(3):  # any theta gives the same number
@@ -238,12 +244,7 @@ def test_var_collapsed_marginal_by_chib(x64):
     y, mask, z, _, _ = _var_problem(seed=1)
     config = BPHMMConfig(num_features=2, emission="ar", ar_bias=True, sequence_effects=C,
                          prior_cov_from="fixed", prior_coef_from="zero", prior_dof=5.0)
-    fam = sw.EmissionFamily(config)
-    data = sw.make_data(fam, y, mask)
-    prior = fam.prior(data, 2)
-    stats, log_norm = fam.state_stats(data.y, data.mask, z, 2)
-    post = fam.posterior(prior, stats)
-    collapsed = np.asarray(fam.log_marginal(prior, post) + log_norm)
+    fam, prior, post, collapsed = _collapsed(config, y, mask, z)
     rng = np.random.default_rng(11)
     for k in range(2):
         for _ in range(3):

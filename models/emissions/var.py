@@ -364,9 +364,8 @@ def offset_draw(key: Array, params: ARParams, seq: ARSequenceStats, concentratio
 def with_offsets(coef: Array, offsets: Array) -> Array:
     """Sequence-specific coefficients: ``offsets[..., D]`` added to the intercept column of
     ``coef[..., D, P]`` (broadcast over leading axes)."""
-    return jnp.concatenate([jnp.broadcast_to(coef[..., :-1], offsets.shape[:-1]
-                                             + coef.shape[-2:-1] + (coef.shape[-1] - 1,)),
-                            (coef[..., -1] + offsets)[..., None]], axis=-1)
+    coef = jnp.broadcast_to(coef, offsets.shape[:-1] + coef.shape[-2:])
+    return coef.at[..., -1].add(offsets)
 
 
 def sequence_prior(prior: MNIW, concentration) -> MNIW:
