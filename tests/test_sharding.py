@@ -47,6 +47,9 @@ def _run(code: str) -> None:
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]
 
 
+# Slow tier (test budget: the default run measured 12.6-18 min on this machine as its load
+# varied, against CI's 15-minute limit); `make test-slow` runs it with the other sharding checks.
+@pytest.mark.slow
 def test_sharded_chains_match_one_device_and_pmap():
     _run("""
         four = fit(chain_method="sharded")
