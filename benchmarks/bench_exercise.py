@@ -31,6 +31,20 @@ counted per exercise and person); with them most do not, and what is left is spl
 at ~0.01: offsets of the intercept are large against the innovation covariance of smooth
 motion. The chains still disagree on the number of states (R-hat > 1.1 in every version).
 
+Why the split-merge move does not clean this up (``bias``, seed 0, one chain, 300 + 200
+sweeps, Hamming 0.307, 21 states with >= 1% of the frames): in the last 200 sweeps it accepted
+0 of 224 merges and 1 of 176 splits. At the last draw, merging a pair of states raises the
+collapsed log posterior log p(F, z | y, hyperparameters) by +46.9 nats for two states of one
+exercise (one used by recordings 1, 3, 5, the other by recording 1 alone) and by +28.4 and
++22.9 for two small spurious states (5 and 9 frames) into the between-exercise state, so the
+model does want those merges. A fourth law for the second anchor that proposes the partner
+state by its emission marginal-likelihood gain (tried, exact-invariance test passed, not
+kept) still accepted 0 of 265 merges (Hamming 0.307, 20 states), at 2.5x the time per fit.
+So choosing the pair is not the only obstacle. The likely one, not yet measured term by term,
+is the probability that the sequential allocation recreates the current split, which enters
+every merge's ratio; a reverse split that need not recreate it frame by frame (restricted
+Gibbs scans, Jain and Neal 2004) is the next thing to try.
+
 Each run has a process of its own (spawned; as in ``bench_bphmm --mode mixing``), sharing a
 persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.
 
