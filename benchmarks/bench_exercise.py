@@ -40,10 +40,20 @@ exercise (one used by recordings 1, 3, 5, the other by recording 1 alone) and by
 model does want those merges. A fourth law for the second anchor that proposes the partner
 state by its emission marginal-likelihood gain (tried, exact-invariance test passed, not
 kept) still accepted 0 of 265 merges (Hamming 0.307, 20 states), at 2.5x the time per fit.
-So choosing the pair is not the only obstacle. The likely one, not yet measured term by term,
-is the probability that the sequential allocation recreates the current split, which enters
-every merge's ratio; a reverse split that need not recreate it frame by frame (restricted
-Gibbs scans, Jain and Neal 2004) is the next thing to try.
+So choosing the pair is not the obstacle: the reverse split is. log q(current split |
+merged), the probability that the sequential allocation recreates the current split, which
+enters every merge's ratio, measured at that draw for 5 random anchor pairs each (anchors'
+neighbourhoods or anchored 2-means launch as the provisional assignment): -10.6 to -9450
+nats for the +46.9 pair, -229 to -24742 and -408 to -45085 for the other two.
+The allocation makes itself near-certain of a split other than the current one, so a merge
+can pass only when both anchors fall where it agrees (for the best of the five, 46.9 nats of
+gain against 10.6 of q, before the anchors' and free slots' terms). Tempering the
+allocation's plug-in log-likelihoods by 0.2 (scored with the same tempering, so still exact:
+the invariance test passed) changed nothing (0 of 224 merges, Hamming 0.307), so the
+confidence does not come from the emission weights alone. The next suspects are the two-state
+chain's stay probability (clipped to [0.5, 0.9999], so each switch that the current split has
+and the proposal does not costs up to 9 nats) and the per-sequence choice of (f_ika, f_ikb).
+Restricted Gibbs scans for the reverse split (Jain and Neal 2004) avoid both.
 
 Each run has a process of its own (spawned; as in ``bench_bphmm --mode mixing``), sharing a
 persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.
