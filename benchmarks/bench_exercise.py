@@ -44,7 +44,9 @@ So choosing the pair is not the obstacle: the reverse split is. log q(current sp
 merged), the probability that the sequential allocation recreates the current split, which
 enters every merge's ratio, measured at that draw for 5 random anchor pairs each (anchors'
 neighbourhoods or anchored 2-means launch as the provisional assignment): -10.6 to -9450
-nats for the +46.9 pair, -229 to -24742 and -408 to -45085 for the other two.
+nats for the +46.9 pair, -211 to -17463 and -488 to -57279 for the other two. These numbers
+are printed by ``PYTHONPATH=. python benchmarks/split_merge_diagnosis.py``; the two variants
+below were patches measured with the same fit and not kept.
 The allocation makes itself near-certain of a split other than the current one, so a merge
 can pass only when both anchors fall where it agrees (for the best of the five, 46.9 nats of
 gain against 10.6 of q, before the anchors' and free slots' terms). Tempering the
