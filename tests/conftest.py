@@ -1,7 +1,24 @@
+import atexit
 import gc
+import os
+import shutil
+import tempfile
 
-import jax
-import pytest
+# A persistent compilation cache for this test process (each xdist worker has its own, so no
+# two processes write one file at once): many tests fit the same model at the same shapes, and
+# jax recompiles a fresh MCMC object's sweep each time (~25 s each on CI's 2 cores; from the
+# cache ~1 s). Set before jax is imported, so subprocesses that tests start inherit it.
+_JAX_CACHE = tempfile.mkdtemp(prefix="jax-test-cache-")
+atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 @pytest.fixture
