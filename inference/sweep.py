@@ -9,7 +9,9 @@ forward scans run over time.
 
 Order of one sweep (``config.moves`` switches the optional ones off for ablations):
 
-  1. ``"features"``: each ``f_ik`` by exact Gibbs with ``z`` summed out (:func:`update_features`);
+  1. ``"features"``: each ``f_ik`` with ``z`` summed out, by exact Gibbs, or, for features of
+     small weight (``config.feature_mh_below``), by Metropolis-Hastings from the prior
+     (:func:`update_features`);
   2. ``"births"``: reversible-jump birth / death of a feature unique to one sequence, one
      proposal per sequence, ``z`` summed out (:func:`birth_death`);
   3. ``z`` by forward filtering, backward sampling (:func:`sample_states`). Steps 1-3 form a
@@ -303,23 +305,48 @@ def feature_log_marginal(num_using, num_seq, ibp_mass, num_feat):
 # Step 1: features
 
 
-def update_features(key, f, cur, omega, eta, ll_t):
-    """Sequential exact Gibbs over k, vectorised over sequences; returns (f, cur, flips)."""
+def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
+    """Step 1: each ``f_ik`` given everything else, ``z`` summed out, sequentially over k and
+    vectorised over sequences (given omega_k the sequences' entries are independent); returns
+    (f, cur, flips).
+
+    Feature k with ``omega_k >= mh_below``: exact Gibbs, one forward pass for the flipped
+    column. Otherwise Metropolis-Hastings with the prior as independence proposal,
+    ``f'_ik ~ Bernoulli(omega_k)``, accepted with probability
+    ``min(1, p(y_i | f'_i) / p(y_i | f_i))`` (the prior cancels against the proposal). Both
+    kernels leave ``p(f_ik | rest)`` invariant, and the choice between them reads only omega,
+    which step 1 does not change. The MH kernel's forward pass runs only when some sequence
+    proposes a change (``lax.cond``): for the features no sequence uses omega_k is of order
+    ``ibp_mass / (L N)``, so it is skipped almost always. ``skip=False`` computes it every
+    time (the reference path of the tests: same draws).
+    """
     num_seq, num_feat = f.shape
     prior_logit = jnp.log(omega) - jnp.log1p(-omega)
-    u = jax.random.uniform(key, (num_feat, num_seq), dtype=eta.dtype)
+    k_u, k_prop = jax.random.split(key)
+    u = jax.random.uniform(k_u, (num_feat, num_seq), dtype=eta.dtype)
+    u_prop = jax.random.uniform(k_prop, (num_feat, num_seq), dtype=eta.dtype)
 
     def body(k, carry):
         f, cur, flips = carry
         fk = f[:, k]
-        flip = marginal(f.at[:, k].set(~fk), eta, ll_t)
+        gibbs = omega[k] >= mh_below
+        proposed = jnp.where(gibbs, ~fk, u_prop[k] < omega[k])
+        change = proposed != fk
+        f_prop = f.at[:, k].set(proposed)
+        if skip:
+            flip = lax.cond(gibbs | jnp.any(change), lambda: marginal(f_prop, eta, ll_t),
+                            lambda: cur)
+        else:
+            flip = marginal(f_prop, eta, ll_t)
         on = jnp.where(fk, cur, flip)
         off = jnp.where(fk, flip, cur)
         # off = -inf when k is the last active feature: the all-off configuration is impossible.
         logit = jnp.where(off == -jnp.inf, jnp.inf, prior_logit[k] + on - off)
-        new = u[k] < jax.nn.sigmoid(logit)
+        # MH: a proposal with no active feature has flip = -inf and is never accepted.
+        accept = change & (jnp.log(u[k]) < flip - cur)
+        new = jnp.where(gibbs, u[k] < jax.nn.sigmoid(logit), jnp.where(accept, proposed, fk))
         flips = flips + jnp.sum(new != fk).astype(jnp.int32)
-        return f.at[:, k].set(new), jnp.where(new, on, off), flips
+        return f.at[:, k].set(new), jnp.where(new == fk, cur, flip), flips
 
     return lax.fori_loop(0, num_feat, body, (f, cur, jnp.zeros((), jnp.int32)))
 
@@ -646,7 +673,8 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     info = empty_info(dtype, 3 if has_offsets else 2)
 
     if "features" in moves:
-        f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t)
+        f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
+                                        config.feature_mh_below)
         info = info._replace(feature_flips=flips)
     prior1 = fam.prior(data, 1)
     if "births" in moves and config.num_birth_proposals > 0:

@@ -137,6 +137,11 @@ class BPHMMConfig:
         chain, uniform on 1..max(1, num_features // 2), so chains start over-dispersed (one
         coarse feature in some chains, many fine ones in others) and R-hat can detect chains
         that have not forgotten their start.
+      feature_mh_below: step 1 updates ``f_ik`` by exact Gibbs when the feature weight
+        ``omega_k`` is at least this, and otherwise by Metropolis-Hastings with the prior
+        ``Bernoulli(omega_k)`` as proposal, whose forward pass is skipped when no sequence
+        proposes a change: the features no sequence uses, most of the truncation, cost
+        (almost) nothing (``inference.sweep.update_features``). 0: Gibbs for every feature.
       num_birth_proposals: birth/death proposals per sequence per sweep.
       birth_window: the longest data window a birth proposal is fitted to; each proposal's
         window length is log-uniform on [min(10, birth_window), birth_window].
@@ -181,6 +186,7 @@ class BPHMMConfig:
     sequence_effects_prior: tuple = (1.0, 1.0)
     moves: tuple = MOVES
     init_num_features: int | None = None
+    feature_mh_below: float = 0.1
     num_birth_proposals: int = 1
     birth_window: int = 200
     birth_sharpness: float = 1.0
@@ -206,6 +212,9 @@ class BPHMMConfig:
         if not (isinstance(self.birth_prior_weight, (int, float))
                 and 0.0 < self.birth_prior_weight < 1.0):
             fail("birth_prior_weight", "must be a number in (0, 1)")
+        if not (isinstance(self.feature_mh_below, (int, float))
+                and 0.0 <= self.feature_mh_below <= 1.0):
+            fail("feature_mh_below", "must be a number in [0, 1]")
         if self.prior_coef_from not in ("auto", "zero", "data"):
             fail("prior_coef_from", "must be one of ('auto', 'zero', 'data')")
         if self.prior_cov_from not in _PRIOR_COV_FROM:

@@ -49,8 +49,9 @@ def test_marginal_matches_enumeration(x64):
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
 
 
-def exact_sweep_distribution(f0, eta, ll, omega):
-    """P(f' | f0) of one sequential exact-Gibbs sweep over k (one sequence), by enumeration."""
+def exact_sweep_distribution(f0, eta, ll, omega, mh_below=0.0):
+    """P(f' | f0) of one sequential sweep over k (one sequence), by enumeration: exact Gibbs
+    for omega_k >= mh_below, else MH with proposal Bernoulli(omega_k)."""
     num_feat = f0.size
     probs = {}
     for final in itertools.product([0, 1], repeat=num_feat):
@@ -60,9 +61,14 @@ def exact_sweep_distribution(f0, eta, ll, omega):
             on, off = cur.copy(), cur.copy()
             on[k], off[k] = True, False
             l_on, l_off = brute_marginal(on, eta, ll), brute_marginal(off, eta, ll)
-            w_on = omega[k] * np.exp(l_on)
-            w_off = (1 - omega[k]) * np.exp(l_off) if np.isfinite(l_off) else 0.0
-            p_on = w_on / (w_on + w_off)
+            if omega[k] >= mh_below:
+                w_on = omega[k] * np.exp(l_on)
+                w_off = (1 - omega[k]) * np.exp(l_off) if np.isfinite(l_off) else 0.0
+                p_on = w_on / (w_on + w_off)
+            elif cur[k]:  # stays on if on is proposed, or off is proposed and refused
+                p_on = omega[k] + (1 - omega[k]) * (1 - min(1.0, np.exp(l_off - l_on)))
+            else:
+                p_on = omega[k] * min(1.0, np.exp(l_on - l_off))
             p *= p_on if final[k] else 1 - p_on
             cur[k] = bool(final[k])
         probs[final] = p
@@ -77,15 +83,28 @@ def chi_square_pvalue(counts, probs):
     return stats.chisquare(counts[keep], expected).pvalue
 
 
-def test_feature_sweep_matches_sequential_conditionals(x64):
+@pytest.mark.parametrize("mh_below", [0.0, 0.5])
+def test_feature_sweep_matches_sequential_conditionals(x64, mh_below):
+    """mh_below = 0: Gibbs for every feature; 0.5: omega = (0.3, 0.7, 0.05), so features 0 and
+    2 take the MH kernel (feature 2's proposal changes nothing in most draws)."""
     eta, ll, omega = tiny_problem(1)
+    if mh_below:
+        omega = np.array([0.3, 0.7, 0.05])
     f0 = np.array([[True, False, True], [False, True, False]])
     cur = g.marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
     num_draws = 4000
     keys = jax.random.split(jax.random.PRNGKey(3), num_draws)
-    sweep = jax.jit(jax.vmap(lambda k: g.update_features(
-        k, jnp.asarray(f0), cur, jnp.asarray(omega), jnp.asarray(eta), jnp.asarray(ll))))
-    f_new, cur_new, flips = sweep(keys)
+
+    def run(skip):
+        return jax.jit(jax.vmap(lambda k: g.update_features(
+            k, jnp.asarray(f0), cur, jnp.asarray(omega), jnp.asarray(eta), jnp.asarray(ll),
+            mh_below, skip=skip)))(keys)
+
+    f_new, cur_new, flips = run(True)
+    # Skipping the forward passes that no proposal needs changes no draw.
+    f_ref, cur_ref, _ = run(False)
+    np.testing.assert_array_equal(np.asarray(f_new), np.asarray(f_ref))
+    np.testing.assert_allclose(np.asarray(cur_new), np.asarray(cur_ref), rtol=1e-12)
     f_new = np.asarray(f_new)
     # The cached marginal follows the accepted configuration.
     i = 7
@@ -96,7 +115,7 @@ def test_feature_sweep_matches_sequential_conditionals(x64):
     assert f_new.any(-1).all(), "a sequence lost all its features"
     np.testing.assert_array_equal(np.asarray(flips), np.sum(f_new != f0[None], axis=(1, 2)))
     for seq in range(2):
-        probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega)
+        probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega, mh_below)
         cells = list(probs)
         counts = [np.sum(np.all(f_new[:, seq] == np.array(c, bool), -1)) for c in cells]
         assert chi_square_pvalue(counts, [probs[c] for c in cells]) > P_FLOOR
