@@ -1,21 +1,31 @@
-"""Why split-merge accepts no merges: the numbers quoted in ``benchmarks/bench_exercise.py``.
+"""Why split-merge accepts so few merges: the numbers quoted in ``benchmarks/bench_exercise.py``
+and in the notes on the driver testbed.
 
-One chain of ``BPHMMConfig(num_features=30, emission="ar")`` on
-``benchmarks.exercise_data.generate(seed)`` (key ``PRNGKey(1000 + seed)``, as
-``bench_exercise`` fits), then, at its last draw:
+One chain on one of two data sets:
+
+* ``--data exercise``: ``BPHMMConfig(num_features=30, emission="ar")`` on
+  ``benchmarks.exercise_data.generate(seed)`` (key ``PRNGKey(1000 + seed)``, as
+  ``bench_exercise`` fits);
+* ``--data testbed``: the pipeline's fit of the driver testbed (default profile, 4 x 14000
+  frames, demonstrations and fit key split from ``PRNGKey(seed)`` as
+  ``experiments.pipeline`` does, standardised, 12-frame block averages, Gaussian emissions
+  with sequence offsets c = 0.2, L = 30),
+
+then, at its last draw:
 
 1. each move's tries and accepts over the kept sweeps;
 2. for every pair of used states, the change in the collapsed log posterior
    ``log p(F, z | y, hyperparameters)`` from merging them
    (:func:`inference.split_merge.collapsed_pair_log_target`), the best ``--pairs`` printed;
-3. for each of those pairs and ``--anchors`` random anchor pairs (one frame of each state),
-   ``log q(current split | merged)``: the probability that the sequential allocation
-   (:func:`inference.split_merge._allocate`) recreates the current split, with each of its two
-   provisional assignments (anchors' neighbourhoods, anchored 2-means launch). A merge's
-   Metropolis-Hastings ratio contains this term.
+3. for each of those pairs, the probability that one try proposes merging it (the two
+   anchors' laws summed over the frames of the two states), and for ``--anchors`` random
+   anchor pairs (one frame of each state) ``log q(current split | merged)``: the probability
+   that the sequential allocation (:func:`inference.split_merge._allocate`) recreates the
+   current split, with each of its two provisional assignments (anchors' neighbourhoods,
+   anchored 2-means launch), and the merge's whole log Metropolis-Hastings ratio.
 
-Usage: PYTHONPATH=. python benchmarks/split_merge_diagnosis.py [--seed 0] [--warmup 300]
-       [--samples 200] [--pairs 3] [--anchors 5]
+Usage: PYTHONPATH=. python benchmarks/split_merge_diagnosis.py [--data exercise|testbed]
+       [--seed 0] [--warmup 300] [--samples 200] [--pairs 3] [--anchors 5]
 """
 
 from __future__ import annotations
@@ -26,15 +36,40 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.exercise_data import generate
 from inference import split_merge as sm
 from inference import sweep as sw
-from inference.gibbs import fit_bphmm, normalised_hamming
+from inference.gibbs import fit_bphmm
+from inference.segmentation import normalised_hamming
 from models.bphmm import BPHMMConfig
+
+
+def exercise(seed):
+    """(y, mask, truth per fitted frame, config, fit key)."""
+    from benchmarks.exercise_data import generate
+
+    y, mask, z_true = generate(seed)
+    return (y, mask, np.where(np.asarray(mask), z_true, 0),
+            BPHMMConfig(num_features=30, emission="ar"), jax.random.PRNGKey(1000 + seed))
+
+
+def testbed(seed, block=12):
+    """The pipeline's block-averaged fit data (experiments.pipeline.fit_states)."""
+    from models import driving
+    from models.recordings import block_average, standardise
+
+    k_demo, k_fit = jax.random.split(jax.random.PRNGKey(seed), 7)[:2]
+    demos = driving.demonstrations(k_demo, driving.TestbedConfig(), 4, 14000)
+    y, _ = standardise(demos.y, demos.mask)
+    yb, mb = block_average(np.where(demos.mask[..., None], y, 0.0), demos.mask, block)
+    yb = np.where(mb[..., None], yb, 0.0).astype(y.dtype)
+    truth = np.asarray(demos.behaviour)[:, ::block][:, :yb.shape[1]]
+    return (yb, mb, np.where(mb, truth, 0),
+            BPHMMConfig(num_features=30, emission="gaussian", sequence_effects=0.2), k_fit)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", choices=("exercise", "testbed"), default="exercise")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--samples", type=int, default=200)
@@ -42,16 +77,15 @@ def main(argv=None):
     parser.add_argument("--anchors", type=int, default=5)
     args = parser.parse_args(argv)
 
-    y, mask, z_true = generate(args.seed)
-    config = BPHMMConfig(num_features=30, emission="ar")
-    fit = fit_bphmm(jax.random.PRNGKey(1000 + args.seed), y, mask, config, args.warmup,
-                    args.samples, num_chains=1, progress_bar=False)
+    y, mask, truth, config, key = (exercise if args.data == "exercise" else testbed)(args.seed)
+    fit = fit_bphmm(key, y, mask, config, args.warmup, args.samples, num_chains=1,
+                    progress_bar=False)
     m = np.asarray(mask)
     seg = np.asarray(fit.segmentation)
     counts = np.bincount(seg[m])
-    print(f"Hamming {normalised_hamming(np.where(m, z_true, 0), seg, mask):.3f}, states >= 1%: "
+    print(f"Hamming {normalised_hamming(truth, seg, mask):.3f} (fitted frames), states >= 1%: "
           f"{int(np.sum(counts >= 0.01 * m.sum()))}")
-    for move in ("birth", "death", "split", "merge"):
+    for move in ("birth", "death", "split", "merge", "swap"):
         print(f"{move}: {int(np.sum(fit.stats[f'{move}_accepts']))} of "
               f"{int(np.sum(fit.stats[f'{move}_tries']))} accepted")
 
@@ -61,52 +95,92 @@ def main(argv=None):
     gamma, kappa, mass = (float(np.ravel(s[n])[-1]) for n in
                           ("transition_concentration", "stickiness", "ibp_mass"))
     fam = sw.EmissionFamily(config)
+    if config.sequence_effects is not None and config.resample_sequence_effects:
+        fam = fam.with_concentration(float(np.ravel(s["sequence_effects"])[-1]))
     data = sw.make_data(fam, *sw.validate_data(y, mask, config))
-    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]),
-                          fam.prior(data, 1))
+    prior1 = fam.prior(data, 1)
+    num_feat = config.num_features
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    prior_all = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (num_feat,) + a.shape[1:]),
+                             prior1)
     num_seq, num_frames = z.shape
+    frames = jnp.arange(num_seq * num_frames)
 
     def merged_of(ka, kb):
         return (f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False),
                 jnp.where(z == kb, ka, z))
 
+    def target(fc, zc, ka, kb):
+        return sm.collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
+                                            mass)
+
     @jax.jit
     def gain(ka, kb):
-        def target(fc, zc):
-            return sm.collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
-                                                mass)
-        return target(*merged_of(ka, kb)) - target(f, z)
+        return target(*merged_of(ka, kb), ka, kb) - target(f, z, ka, kb)
+
+    def second_anchor(a1, zc):
+        stats = fam.stats(data.y, data.mask, zc, num_feat)
+        partner = sm._merge_partner_log_probs(zc.reshape(-1)[a1], zc, stats, data, prior_all,
+                                              fam)
+        return sm._second_anchor_log_probs(a1, zc, data, partner)[0]
+
+    @jax.jit
+    def propose_prob(ka, kb):
+        """P(one try picks anchor 1 in ka and anchor 2 in kb, or the other way round)."""
+        lp1 = jnp.exp(sm._first_anchor_log_probs(z, data.usable, num_feat))
+        flat = z.reshape(-1)
+
+        def one(a1):  # a1 in ka or kb: the mass of anchor 2 in the other state
+            other = jnp.where(flat[a1] == ka, kb, ka)
+            return lp1[a1] * jnp.sum(jnp.where(flat == other, jnp.exp(second_anchor(a1, z)),
+                                               0.0))
+
+        in_pair = data.usable.reshape(-1) & ((flat == ka) | (flat == kb))
+        return jnp.sum(jnp.where(in_pair, jax.lax.map(one, frames), 0.0))
 
     @jax.jit
     def reverse_log_q(key, a1, a2):
         """log q(current split | merged) for anchors a1 (state ka) and a2 (state kb), with
-        each provisional assignment (the two halves of the move's proposal mixture)."""
+        each provisional assignment (the two halves of the move's proposal mixture), and the
+        merge's log ratio."""
         flat = z.reshape(-1)
         ka, kb = flat[a1], flat[a2]
         f_m, z_m = merged_of(ka, kb)
         in_s = f_m[:, ka]
         merged = (z_m == ka) & in_s[:, None]
-        frames = jnp.arange(num_seq * num_frames)
         anchor_a = (frames == a1).reshape(num_seq, num_frames)
         anchor_b = (frames == a2).reshape(num_seq, num_frames)
         opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
         codes = sm._provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config)
-        return [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c, True,
-                             z == kb, opt_now)[2] for c in codes]
+        log_q = [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c, True,
+                              z == kb, opt_now)[2] for c in codes]
+        log_anchor = (sm._first_anchor_log_probs(z, data.usable, num_feat)[a1]
+                      + second_anchor(a1, z)[a2]
+                      - sm._first_anchor_log_probs(z_m, data.usable, num_feat)[a1]
+                      - second_anchor(a1, z_m)[a2])
+        n_free = jnp.maximum(jnp.sum(~jnp.any(f_m, 0)), 1).astype(log_anchor.dtype)
+        ratio = (target(f_m, z_m, ka, kb) - target(f, z, ka, kb) - log_anchor
+                 + jnp.logaddexp(*log_q) - jnp.log(2.0) - jnp.log(n_free))
+        return log_q, ratio
 
     zn = np.asarray(z)
-    used = [k for k in range(config.num_features) if np.any((zn == k) & m)]
+    used = [k for k in range(num_feat) if np.any((zn == k) & m)]
     gains = sorted(((float(gain(a, b)), a, b) for i, a in enumerate(used) for b in used[i + 1:]),
                    reverse=True)
     rng = np.random.default_rng(args.seed)
-    print(f"{len(used)} states used; best merges, and log q(current split | merged) for "
-          f"{args.anchors} random anchor pairs (neighbourhoods / launch):")
+    print(f"{len(used)} states used; best merges, the probability that a try proposes each, and "
+          f"log q(current split | merged) for {args.anchors} random anchor pairs "
+          f"(neighbourhoods / launch) with the merge's log MH ratio:")
     for g, a, b in gains[:args.pairs]:
         in_a, in_b = np.flatnonzero((zn == a) & m), np.flatnonzero((zn == b) & m)
-        qs = [reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(in_a)), int(rng.choice(in_b)))
-              for i in range(args.anchors)]
-        print(f"  {a} + {b} ({in_a.size} + {in_b.size} frames): gain {g:+.1f} nats; log q "
-              + ", ".join(f"{float(q1):.1f} / {float(q2):.1f}" for q1, q2 in qs))
+        print(f"  {a} + {b} ({in_a.size} + {in_b.size} frames, used by sequences "
+              f"{np.flatnonzero(np.any((zn == a) & m, 1)).tolist()} / "
+              f"{np.flatnonzero(np.any((zn == b) & m, 1)).tolist()}): gain {g:+.1f} nats, "
+              f"P(proposed in a try) {float(propose_prob(a, b)):.4f}")
+        for i in range(args.anchors):
+            (q1, q2), ratio = reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(in_a)),
+                                            int(rng.choice(in_b)))
+            print(f"    log q {float(q1):.1f} / {float(q2):.1f}, log ratio {float(ratio):+.1f}")
     print("next pairs:", ", ".join(f"{a} + {b} {g:+.1f}" for g, a, b in
                                    gains[args.pairs:args.pairs + 3]))
 

@@ -13,9 +13,12 @@ One try:
 1. Two anchor frames. The first from an even mixture of the uniform law on usable frames and
    "a used state uniformly, then one of its frames" (small states get proposed); the second,
    given the first, from an even mixture of the uniform law, one that favours frames whose
-   data look like the first's (merges of look-alike states) and the uniform law on the first
-   anchor's state (splits). Both laws depend on the state, so the anchors' probability under
-   both configurations enters the ratio.
+   data look like the first's (merges of look-alike states), the uniform law on the first
+   anchor's state (splits) and "a partner state by how much pooling it with the first
+   anchor's state raises the emission marginal likelihood, then one of its frames" (the
+   merges the data favour: without it a merge of two small states, e.g. the transient states
+   of two sequences, is proposed about once in a thousand tries). Both laws depend on the
+   state, so the anchors' probability under both configurations enters the ratio.
 2. ``ka = z(anchor 1)``. If ``z(anchor 2) == ka``, propose a **split** of ``ka``: anchor 2's part
    gets a label ``kb`` drawn uniformly from the ``n_free`` features that no sequence uses.
    Otherwise propose the **merge** of ``kb = z(anchor 2)`` into ``ka`` (``f_.ka <- f_.ka or
@@ -250,11 +253,30 @@ def _first_anchor_log_probs(z, usable, num_feat):
     return jnp.where(u, lp, -jnp.inf)
 
 
-def _second_anchor_log_probs(a1, z, data):
+def _merge_partner_log_probs(ka, z, stats, data, prior_all, fam):
+    """[L] log P(partner state | anchor 1's state ka, z): a softmax over the other used states
+    of the gain in the emission marginal likelihood from pooling their frames with ka's
+    (``stats``: every state's plain conjugate statistics under z, offsets ignored; any
+    function of (z, y) keeps the ratio exact, and this one ranks duplicates and look-alike
+    small states first). All -inf when no other state is used."""
+    num_feat = prior_all.dof.shape[0]
+    dtype = prior_all.dof.dtype
+    n_k = jnp.zeros(num_feat, dtype).at[z.reshape(-1)].add(data.usable.reshape(-1).astype(dtype))
+    alone = fam.log_marginal(prior_all, fam.posterior(prior_all, stats))
+    pooled = jax.tree.map(lambda a: a[ka][None] + a, stats)
+    gain = fam.log_marginal(prior_all, fam.posterior(prior_all, pooled)) - alone - alone[ka]
+    ok = (n_k > 0) & (jnp.arange(num_feat) != ka)
+    return jnp.where(jnp.any(ok), jax.nn.log_softmax(jnp.where(ok, gain, -jnp.inf)), -jnp.inf)
+
+
+def _second_anchor_log_probs(a1, z, data, partner):
     """[N*T] log P(anchor 2 = frame | anchor 1, z): an even mixture of the uniform law on the
     other usable frames, a law favouring frames whose data are close to anchor 1's (squared
-    distance relative to its mean over frames; proposes merges of look-alike states), and
-    the uniform law on the other usable frames of anchor 1's state (proposes splits)."""
+    distance relative to its mean over frames; proposes merges of look-alike states), the
+    uniform law on the other usable frames of anchor 1's state (proposes splits), and "a
+    partner state from ``partner`` (:func:`_merge_partner_log_probs` at this z), then one of
+    its frames uniformly" (proposes the merges the data favour, whatever their size). Also
+    returns whether any other frame is usable."""
     dim = data.y.shape[-1]
     usable = data.usable.reshape(-1)
     zf = z.reshape(-1)
@@ -265,16 +287,21 @@ def _second_anchor_log_probs(a1, z, data):
     similar = jnp.where(ok, -2.0 * d2 / jnp.maximum(scale, jnp.finfo(d2.dtype).tiny), -jnp.inf)
     uniform = jnp.where(ok, 0.0, -jnp.inf)
     same = ok & (zf == zf[a1])
-    parts = [jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar)]
-    parts.append(jnp.where(jnp.any(same), jax.nn.log_softmax(jnp.where(same, 0.0, -jnp.inf)),
-                           -jnp.inf))
-    # An empty "same state" part (anchor 1 alone in its state) leaves a two-part mixture.
-    num_parts = jnp.where(jnp.any(same), 3.0, 2.0)
+    n_k = jnp.zeros(partner.shape[0], d2.dtype).at[zf].add(usable.astype(d2.dtype))
+    has_partner = jnp.any(jnp.isfinite(partner))
+    parts = [jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar),
+             jnp.where(jnp.any(same), jax.nn.log_softmax(jnp.where(same, 0.0, -jnp.inf)),
+                       -jnp.inf),
+             jnp.where(usable & has_partner,
+                       partner[zf] - jnp.log(jnp.maximum(n_k[zf], 1.0)), -jnp.inf)]
+    # An empty part (anchor 1 alone in its state, or no other state used) leaves the others.
+    num_parts = 2.0 + jnp.any(same) + has_partner
     return logsumexp(jnp.stack(parts), axis=0) - jnp.log(num_parts), jnp.any(ok)
 
 
-def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
-    """One split-merge try; returns (f, z, is_split, tried, accepted)."""
+def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    """One split-merge try; ``stats``: every state's plain statistics under z (``fam.stats``,
+    for the partner law). Returns (f, z, stats, is_split, tried, accepted)."""
     num_seq, num_frames = z.shape
     dtype = prior1.dof.dtype
     prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
@@ -282,10 +309,18 @@ def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mas
     num_feat = f.shape[1]
     a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat))
     a1 = a1.astype(jnp.int32)
-    logits2, have_pair = _second_anchor_log_probs(a1, z, data)
-    a2 = jax.random.categorical(k_a2, logits2).astype(jnp.int32)
+    prior_all = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (num_feat,) + a.shape[1:]),
+                             prior1)
     flat = z.reshape(-1)
-    ka, kb_now = flat[a1], flat[a2]
+    ka = flat[a1]  # anchor 1's state in both configurations
+
+    def second_anchor(zc, stats_c):
+        partner = _merge_partner_log_probs(ka, zc, stats_c, data, prior_all, fam)
+        return _second_anchor_log_probs(a1, zc, data, partner)
+
+    logits2, have_pair = second_anchor(z, stats)
+    a2 = jax.random.categorical(k_a2, logits2).astype(jnp.int32)
+    kb_now = flat[a2]
     is_split = ka == kb_now
     free = ~jnp.any(f, 0)
     new_slot = jax.random.categorical(k_slot, jnp.where(free, 0.0, -jnp.inf)).astype(z.dtype)
@@ -321,19 +356,28 @@ def split_merge_once(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mas
         return collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
                                          ibp_mass)
 
-    # The first anchor's law depends on the state, so its probability under each
-    # configuration enters the ratio.
+    # Both anchors' laws depend on the state, so their probability under each configuration
+    # enters the ratio; the current z is one of the two, so the second anchor's law needs one
+    # more evaluation, at the other.
+    # The other configuration's statistics from the current ones: a merge pools kb into ka,
+    # a split moves its second part (one pass over the frames for one state) from ka to kb.
+    part = fam.stats(data.y, data.mask, jnp.where(merged & x, 0, 1), 1)
+    moved = jax.tree.map(lambda a, p: jnp.where(is_split, p[0], a[kb]), stats, part)
+    stats_other = jax.tree.map(lambda a, m: a.at[ka].add(jnp.where(is_split, -m, m))
+                               .at[kb].set(jnp.where(is_split, m, 0.0)), stats, moved)
+    second_other = second_anchor(jnp.where(is_split, z_split, z_merged), stats_other)[0][a2]
+    log_second = jnp.where(is_split, second_other - logits2[a2], logits2[a2] - second_other)
     log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat)[a1]
-                  + _second_anchor_log_probs(a1, z_split, data)[0][a2]
-                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1]
-                  - _second_anchor_log_probs(a1, z_merged, data)[0][a2])
+                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1] + log_second)
     log_split = (target(f_split, z_split) - target(f_merged, z_merged) + log_anchor - log_q
                  + jnp.log(jnp.maximum(n_free_merged, 1.0)))
     log_ratio = jnp.where(is_split, log_split, -log_split)
     accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
     f_new = jnp.where(is_split, f_split, f_merged)
     z_new = jnp.where(is_split, z_split, z_merged)
-    return (jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), is_split, tried, accept)
+    stats_new = jax.tree.map(lambda a, b: jnp.where(accept, a, b), stats_other, stats)
+    return (jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), stats_new, is_split,
+            tried, accept)
 
 
 def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
@@ -341,14 +385,17 @@ def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
     split accepts, merge tries, merge accepts)."""
 
     def body(carry, key):
-        f, z = carry
-        f, z, is_split, tried, accepted = split_merge_once(key, f, z, data, prior1, fam, config,
-                                                           gamma, kappa, ibp_mass)
+        f, z, stats = carry
+        f, z, stats, is_split, tried, accepted = split_merge_once(
+            key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass)
         counts = jnp.stack([tried & is_split, accepted & is_split, tried & ~is_split,
                             accepted & ~is_split]).astype(jnp.int32)
-        return (f, z), counts
+        return (f, z, stats), counts
 
-    (f, z), counts = lax.scan(body, (f, z), jax.random.split(key, config.num_split_merge))
+    # The states' statistics are computed once and carried (each try updates them).
+    stats = fam.stats(data.y, data.mask, z, f.shape[1])
+    (f, z, _), counts = lax.scan(body, (f, z, stats),
+                                 jax.random.split(key, config.num_split_merge))
     return f, z, jnp.sum(counts, 0)
 
 

@@ -265,10 +265,20 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
     prior1 = one_state_prior(fam, data)
     h = {k: jnp.asarray(v, jnp.float64) for k, v in hyper.items()}
-    step = jax.jit(jax.vmap(lambda key, f, z: move(
-        key, f, z, data, prior1, fam, config, h["gamma"], h["kappa"], h["ibp_mass"])))
+    def stats_of(z):
+        return fam.stats(data.y, data.mask, z, num_feat)
+
+    def one(key, f, z):
+        f1, z1, stats1, *rest = move(key, f, z, stats_of(z), data, prior1, fam, config,
+                                     h["gamma"], h["kappa"], h["ibp_mass"])
+        # The statistics the move carries are those of its new z.
+        drift = jax.tree.map(lambda a, b: jnp.max(jnp.abs(a - b)), stats1, stats_of(z1))
+        return (f1, z1, *rest, jnp.max(jnp.stack(jax.tree.leaves(drift))))
+
+    step = jax.jit(jax.vmap(one))
     keys = jax.random.split(jax.random.PRNGKey(seed), num_draws)
-    f1, z1, is_split, tried, accepted = in_chunks(step, keys, fs[start], zs[start])
+    f1, z1, is_split, tried, accepted, drift = in_chunks(step, keys, fs[start], zs[start])
+    assert np.max(drift) < 1e-9, np.max(drift)
     end = lookup(state_codes(f1, z1, num_feat), codes)
     counts = np.bincount(end, minlength=probs.size)
     p_full = pooled_chisquare(counts, probs)

@@ -370,13 +370,19 @@ def offset_fit():
     from inference.gibbs import fit_bphmm
 
     y, z = shifted_demonstrations()
-    # c held at 1 (offsets as large as the within-state spread; the data's is ~0.1). With c
-    # resampled from 1 the chains drop it to ~0.02 and keep features permuted across
-    # sequences: measured on these data, log p(F, z | y, c) of the truth peaks at 649.5
-    # (c = 0.05) and of one permutation at 645.7 (c = 0.02), so with four sequences the
-    # permuted labellings together hold much of the posterior: offsets as free as that leave
-    # the features' identity across sequences weakly identified.
-    config = BPHMMConfig(num_features=10, sequence_effects=1.0, resample_sequence_effects=False)
+    # c held at the data's own value: offsets ~ N(0, cov / c) with sd 1.5 against the
+    # within-state sd 0.5 give c = 1 / 9 (every seed of 0, 1, 2 then recovers the truth
+    # exactly). At c = 1 (offsets a third of the data's) the posterior prefers labellings that
+    # permute the features across sequences: measured, a 4-state permuted configuration with
+    # collapsed log p(F, z | y, hyperparameters) 430.0 against the truth's 426.2 at the same
+    # hyperparameters, which 5 of 6 random streams found, so a test at c = 1 passes or fails
+    # with the stream. With c resampled the chains drop it to ~0.02 and keep features permuted
+    # across sequences: log p(F, z | y, c) of the truth peaks at 649.5 (c = 0.05) and of one
+    # permutation at 645.7 (c = 0.02), so with four sequences the permuted labellings together
+    # hold much of the posterior: offsets as free as that leave the features' identity across
+    # sequences weakly identified.
+    config = BPHMMConfig(num_features=10, sequence_effects=1.0 / 9.0,
+                         resample_sequence_effects=False)
     fit = fit_bphmm(jax.random.PRNGKey(0), y, None, config, num_warmup=100, num_samples=30,
                     num_chains=2, progress_bar=False)
     return fit, y, z
@@ -418,10 +424,11 @@ def test_swap_leaves_the_collapsed_posterior_invariant(x64):
     from inference import split_merge as sm
     from tests.test_moves_exact import P_FLOOR, split_merge_exact
 
-    def swap(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+    def swap(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass):
         f, z, tried, accepted = sm.swap_once(key, f, z, data, prior1, fam, config, gamma,
                                              kappa, ibp_mass)
-        return f, z, jnp.zeros_like(tried), tried, accepted  # is_split: none
+        stats = fam.stats(data.y, data.mask, z, f.shape[1])  # the harness checks them
+        return f, z, stats, jnp.zeros_like(tried), tried, accepted  # is_split: none
 
     num_draws = 100_000
     p_full, _, _, rates = split_merge_exact("gaussian", num_draws, seed=4, move=swap)
