@@ -119,7 +119,7 @@ def main(argv=None):
         return target(*merged_of(ka, kb), ka, kb) - target(f, z, ka, kb)
 
     def second_anchor(a1, zc):
-        stats = fam.stats(data.y, data.mask, zc, num_feat)
+        stats = sm._partner_stats(fam, data, zc, num_feat)
         partner = sm._merge_partner_log_probs(zc.reshape(-1)[a1], zc, stats, data, prior_all,
                                               fam)
         return sm._second_anchor_log_probs(a1, zc, data, partner)[0]

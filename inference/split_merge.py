@@ -253,18 +253,40 @@ def _first_anchor_log_probs(z, usable, num_feat):
     return jnp.where(u, lp, -jnp.inf)
 
 
+def _partner_stats(fam, data, z, num):
+    """The statistics the partner law scores, for ``num`` states under z: the plain conjugate
+    ones ``[num, ...]``, or with sequence offsets the per-sequence ones ``[N, num, ...]`` (so
+    the offsets are integrated out, as in the target: two states of one behaviour at two
+    drivers' postures pool well only so)."""
+    if fam.concentration is None:
+        return fam.stats(data.y, data.mask, z, num)
+    return fam.family.sequence_stats(data.y, data.mask, z, num)
+
+
+def _state_axis(fam):
+    return 0 if fam.concentration is None else 1
+
+
 def _merge_partner_log_probs(ka, z, stats, data, prior_all, fam):
     """[L] log P(partner state | anchor 1's state ka, z): a softmax over the other used states
     of the gain in the emission marginal likelihood from pooling their frames with ka's
-    (``stats``: every state's plain conjugate statistics under z, offsets ignored; any
-    function of (z, y) keeps the ratio exact, and this one ranks duplicates and look-alike
-    small states first). All -inf when no other state is used."""
+    (``stats``: :func:`_partner_stats` under z; any function of (z, y) keeps the ratio exact,
+    and this one ranks duplicates and look-alike small states first). All -inf when no other
+    state is used."""
     num_feat = prior_all.dof.shape[0]
     dtype = prior_all.dof.dtype
     n_k = jnp.zeros(num_feat, dtype).at[z.reshape(-1)].add(data.usable.reshape(-1).astype(dtype))
-    alone = fam.log_marginal(prior_all, fam.posterior(prior_all, stats))
-    pooled = jax.tree.map(lambda a: a[ka][None] + a, stats)
-    gain = fam.log_marginal(prior_all, fam.posterior(prior_all, pooled)) - alone - alone[ka]
+    axis = _state_axis(fam)
+
+    def score(st):
+        if fam.concentration is None:
+            return fam.log_marginal(prior_all, fam.posterior(prior_all, st))
+        pooled, log_norm = fam.family.offset_stats(st, fam.concentration)
+        return fam.log_marginal(prior_all, fam.posterior(prior_all, pooled)) + log_norm
+
+    alone = score(stats)
+    with_ka = jax.tree.map(lambda a: jnp.take(a, ka[None], axis=axis) + a, stats)
+    gain = score(with_ka) - alone - alone[ka]
     ok = (n_k > 0) & (jnp.arange(num_feat) != ka)
     return jnp.where(jnp.any(ok), jax.nn.log_softmax(jnp.where(ok, gain, -jnp.inf)), -jnp.inf)
 
@@ -300,8 +322,8 @@ def _second_anchor_log_probs(a1, z, data, partner):
 
 
 def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass):
-    """One split-merge try; ``stats``: every state's plain statistics under z (``fam.stats``,
-    for the partner law). Returns (f, z, stats, is_split, tried, accepted)."""
+    """One split-merge try; ``stats``: :func:`_partner_stats` of every state under z (for
+    the partner law). Returns (f, z, stats, is_split, tried, accepted)."""
     num_seq, num_frames = z.shape
     dtype = prior1.dof.dtype
     prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
@@ -361,10 +383,16 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     # more evaluation, at the other.
     # The other configuration's statistics from the current ones: a merge pools kb into ka,
     # a split moves its second part (one pass over the frames for one state) from ka to kb.
-    part = fam.stats(data.y, data.mask, jnp.where(merged & x, 0, 1), 1)
-    moved = jax.tree.map(lambda a, p: jnp.where(is_split, p[0], a[kb]), stats, part)
-    stats_other = jax.tree.map(lambda a, m: a.at[ka].add(jnp.where(is_split, -m, m))
-                               .at[kb].set(jnp.where(is_split, m, 0.0)), stats, moved)
+    part = _partner_stats(fam, data, jnp.where(merged & x, 0, 1), 1)
+    axis = _state_axis(fam)
+
+    def other(a, p):
+        a, p = jnp.moveaxis(a, axis, 0), jnp.moveaxis(p, axis, 0)[0]
+        m = jnp.where(is_split, p, a[kb])
+        a = a.at[ka].add(jnp.where(is_split, -m, m)).at[kb].set(jnp.where(is_split, m, 0.0))
+        return jnp.moveaxis(a, 0, axis)
+
+    stats_other = jax.tree.map(other, stats, part)
     second_other = second_anchor(jnp.where(is_split, z_split, z_merged), stats_other)[0][a2]
     log_second = jnp.where(is_split, second_other - logits2[a2], logits2[a2] - second_other)
     log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat)[a1]
@@ -393,7 +421,7 @@ def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
         return (f, z, stats), counts
 
     # The states' statistics are computed once and carried (each try updates them).
-    stats = fam.stats(data.y, data.mask, z, f.shape[1])
+    stats = _partner_stats(fam, data, z, f.shape[1])
     (f, z, _), counts = lax.scan(body, (f, z, stats),
                                  jax.random.split(key, config.num_split_merge))
     return f, z, jnp.sum(counts, 0)

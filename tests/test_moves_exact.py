@@ -266,7 +266,7 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     prior1 = one_state_prior(fam, data)
     h = {k: jnp.asarray(v, jnp.float64) for k, v in hyper.items()}
     def stats_of(z):
-        return fam.stats(data.y, data.mask, z, num_feat)
+        return sm._partner_stats(fam, data, z, num_feat)
 
     def one(key, f, z):
         f1, z1, stats1, *rest = move(key, f, z, stats_of(z), data, prior1, fam, config,

@@ -427,7 +427,7 @@ def test_swap_leaves_the_collapsed_posterior_invariant(x64):
     def swap(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass):
         f, z, tried, accepted = sm.swap_once(key, f, z, data, prior1, fam, config, gamma,
                                              kappa, ibp_mass)
-        stats = fam.stats(data.y, data.mask, z, f.shape[1])  # the harness checks them
+        stats = sm._partner_stats(fam, data, z, f.shape[1])  # the harness checks them
         return f, z, stats, jnp.zeros_like(tried), tried, accepted  # is_split: none
 
     num_draws = 100_000
