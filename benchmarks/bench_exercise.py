@@ -38,9 +38,10 @@ collapsed log posterior log p(F, z | y, hyperparameters) by +46.9 nats for two s
 exercise (one used by recordings 1, 3, 5, the other by recording 1 alone) and by +28.4 and
 +22.9 for two small spurious states (5 and 9 frames) into the between-exercise state, so the
 model does want those merges. A fourth law for the second anchor that proposes the partner
-state by its emission marginal-likelihood gain (since kept: on the driver testbed it is what
-lets the move propose the merges it accepts, see ``benchmarks/split_merge_diagnosis.py``)
-still accepted 0 of 265 merges here (Hamming 0.307, 20 states). So on these data choosing
+state by its emission marginal-likelihood gain (since kept: on the driver testbed, without
+it, merges with a log ratio of +16 to +32 nats were proposed in 0.04-0.1% of the tries;
+``benchmarks/split_merge_diagnosis.py --data testbed``) still accepted 0 of 265 merges here
+(Hamming 0.307, 20 states). So on these data choosing
 the pair is not the obstacle: the reverse split is. log q(current split |
 merged), the probability that the sequential allocation recreates the current split, which
 enters every merge's ratio, measured at that draw for 5 random anchor pairs each (anchors'
