@@ -265,6 +265,7 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
     prior1 = one_state_prior(fam, data)
     h = {k: jnp.asarray(v, jnp.float64) for k, v in hyper.items()}
+
     def stats_of(z):
         return sm._partner_stats(fam, data, z, num_feat)
 

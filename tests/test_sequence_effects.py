@@ -375,12 +375,12 @@ def offset_fit():
     # exactly). At c = 1 (offsets a third of the data's) the posterior prefers labellings that
     # permute the features across sequences: measured, a 4-state permuted configuration with
     # collapsed log p(F, z | y, hyperparameters) 430.0 against the truth's 426.2 at the same
-    # hyperparameters, which 5 of 6 random streams found, so a test at c = 1 passes or fails
-    # with the stream. With c resampled the chains drop it to ~0.02 and keep features permuted
-    # across sequences: log p(F, z | y, c) of the truth peaks at 649.5 (c = 0.05) and of one
-    # permutation at 645.7 (c = 0.02), so with four sequences the permuted labellings together
-    # hold much of the posterior: offsets as free as that leave the features' identity across
-    # sequences weakly identified.
+    # hyperparameters (Hamming 0.2-0.225 to the truth), which each of 10 other random streams
+    # tried found, so a test at c = 1 passed on one stream only. With c resampled the chains
+    # drop it to ~0.02 and keep features permuted across sequences: log p(F, z | y, c) of the
+    # truth peaks at 649.5 (c = 0.05) and of one permutation at 645.7 (c = 0.02), so with four
+    # sequences the permuted labellings together hold much of the posterior: offsets as free
+    # as that leave the features' identity across sequences weakly identified.
     config = BPHMMConfig(num_features=10, sequence_effects=1.0 / 9.0,
                          resample_sequence_effects=False)
     fit = fit_bphmm(jax.random.PRNGKey(0), y, None, config, num_warmup=100, num_samples=30,
