@@ -118,8 +118,9 @@ def main(argv=None):
     def gain(ka, kb):
         return target(*merged_of(ka, kb), ka, kb) - target(f, z, ka, kb)
 
-    def second_anchor(a1, zc):
-        stats = sm._partner_stats(fam, data, zc, num_feat)
+    stats_z = sm._partner_stats(fam, data, z, num_feat)  # the partner law's, at the last draw
+
+    def second_anchor(a1, zc, stats):
         partner = sm._merge_partner_log_probs(zc.reshape(-1)[a1], zc, stats, data, prior_all,
                                               fam)
         return sm._second_anchor_log_probs(a1, zc, data, partner)[0]
@@ -132,8 +133,8 @@ def main(argv=None):
 
         def one(a1):  # a1 in ka or kb: the mass of anchor 2 in the other state
             other = jnp.where(flat[a1] == ka, kb, ka)
-            return lp1[a1] * jnp.sum(jnp.where(flat == other, jnp.exp(second_anchor(a1, z)),
-                                               0.0))
+            return lp1[a1] * jnp.sum(jnp.where(flat == other,
+                                               jnp.exp(second_anchor(a1, z, stats_z)), 0.0))
 
         in_pair = data.usable.reshape(-1) & ((flat == ka) | (flat == kb))
         return jnp.sum(jnp.where(in_pair, jax.lax.map(one, frames), 0.0))
@@ -155,9 +156,9 @@ def main(argv=None):
         log_q = [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c, True,
                               z == kb, opt_now)[2] for c in codes]
         log_anchor = (sm._first_anchor_log_probs(z, data.usable, num_feat)[a1]
-                      + second_anchor(a1, z)[a2]
+                      + second_anchor(a1, z, stats_z)[a2]
                       - sm._first_anchor_log_probs(z_m, data.usable, num_feat)[a1]
-                      - second_anchor(a1, z_m)[a2])
+                      - second_anchor(a1, z_m, sm._partner_stats(fam, data, z_m, num_feat))[a2])
         n_free = jnp.maximum(jnp.sum(~jnp.any(f_m, 0)), 1).astype(log_anchor.dtype)
         ratio = (target(f_m, z_m, ka, kb) - target(f, z, ka, kb) - log_anchor
                  + jnp.logaddexp(*log_q) - jnp.log(2.0) - jnp.log(n_free))
