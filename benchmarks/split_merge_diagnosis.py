@@ -153,8 +153,8 @@ def main(argv=None):
         anchor_b = (frames == a2).reshape(num_seq, num_frames)
         opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
         codes = sm._provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config)
-        log_q = [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c, True,
-                              z == kb, opt_now)[2] for c in codes]
+        log_q = [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c,
+                              codes[1], True, z == kb, opt_now)[2] for c in codes]
         log_anchor = (sm._first_anchor_log_probs(z, data.usable, num_feat)[a1]
                       + second_anchor(a1, z, stats_z)[a2]
                       - sm._first_anchor_log_probs(z_m, data.usable, num_feat)[a1]

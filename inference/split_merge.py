@@ -28,15 +28,17 @@ One try:
    assignment: either the merged frames near each anchor only, or that seed refined by a few
    anchored 2-means iterations (plug-in emissions refitted to the hard assignment, anchors
    fixed to their halves); the proposal is an even mixture of the two. The sequences are then
-   visited in a random order, and each sequence's part is drawn given plug-in emissions
-   fitted to the sequences already allocated plus the provisional assignment of those not
-   yet visited: its pair of features ``(f_ika, f_ikb)`` in {(1, 0), (0, 1), (1, 1)} with
-   weights proportional to the likelihood of all-a, all-b, or any path, and for (1, 1) its
-   states at the merged frames by forward filtering, backward sampling of a two-state sticky
-   chain (stay probability from the mean run length of the provisional assignment), anchors
-   clamped. Every choice has an exact probability, so ``q(split | merged)`` is exact in both
-   directions (a merge evaluates the probability that the split proposal would recreate the
-   current state).
+   visited in a random order, and each sequence's part is drawn given the sequences already
+   allocated plus the provisional assignment of those not yet visited: its pair of features
+   ``(f_ika, f_ikb)`` in {(1, 0), (0, 1), (1, 1)} with weights proportional to the collapsed
+   predictive of its frames (emission parameters, and with sequence offsets its own offsets,
+   integrated out) all in a, all in b, or split as the 2-means launch splits them, each times
+   that path's probability under a two-state sticky chain (stay probability from the mean
+   run length of the provisional assignment); for (1, 1) its states at the merged frames by
+   forward filtering, backward sampling of that chain with plug-in emissions (with offsets,
+   at the sequence's own offsets), anchors clamped. Every choice has an exact probability,
+   so ``q(split | merged)`` is exact in both directions (a merge evaluates the probability
+   that the split proposal would recreate the current state).
 4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchors | split)
    - log P(anchors | merged) - log q(split | merged) + log n_free(merged)``, and the merge
    ratio is its inverse.
@@ -86,12 +88,22 @@ def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp
     return trans + feat + emis
 
 
+def _path_log_prior(x, merged, rho):
+    """log probability of part x [T] (True = b) under the two-state sticky chain on the merged
+    frames (stay probability rho; each run of merged frames starts from (1/2, 1/2))."""
+    xi = x.astype(jnp.int32)
+    prev = jnp.concatenate([jnp.zeros(1, jnp.int32), xi[:-1]])
+    start = merged & jnp.concatenate([jnp.ones(1, bool), ~merged[:-1]])
+    step = jnp.where(start, jnp.log(0.5), jnp.where(prev == xi, jnp.log(rho), jnp.log1p(-rho)))
+    return jnp.sum(jnp.where(merged, step, 0.0))
+
+
 def _pair_chain(e, merged, rho):
     """Two-state sticky chain on the merged frames of one sequence.
 
     e [T, 2]: log emission weights (0 where no likelihood, -inf where clamped); merged [T]
     bool. Runs of merged frames start from (1/2, 1/2); frames outside them are ignored.
-    Returns (log filtered [T, 2], log Z, path log joint function, run ends).
+    Returns (log filtered [T, 2], log Z, path log joint function, run ends, log transitions).
     """
     dtype = e.dtype
     start = merged & jnp.concatenate([jnp.ones(1, bool), ~merged[:-1]])
@@ -111,21 +123,18 @@ def _pair_chain(e, merged, rho):
     log_z = jnp.sum(c)
 
     def path_log_joint(x):
-        xi = x.astype(jnp.int32)
-        prev = jnp.concatenate([jnp.zeros(1, jnp.int32), xi[:-1]])
-        step = jnp.where(start, log_init[0], log_p[prev, xi])
-        emit = jnp.take_along_axis(e, xi[:, None], axis=1)[:, 0]
-        return jnp.sum(jnp.where(merged, step + emit, 0.0))
+        emit = jnp.take_along_axis(e, x.astype(jnp.int32)[:, None], axis=1)[:, 0]
+        return _path_log_prior(x, merged, rho) + jnp.sum(jnp.where(merged, emit, 0.0))
 
     return log_alpha, log_z, path_log_joint, end, log_p
 
 
-def _allocate_sequence(key, e, merged, rho, evaluate, x_given, opt_given):
-    """Option (0: a only, 1: b only, 2: both) and part x [T] (True = b) of one sequence, with
-    the log probability of the choice; in evaluate mode, of the given choice."""
+def _allocate_sequence(key, e, merged, rho, log_w, evaluate, x_given, opt_given):
+    """Option (0: a only, 1: b only, 2: both; log weights ``log_w`` [3]) and part x [T]
+    (True = b) of one sequence, with the log probability of the choice; in evaluate mode, of
+    the given choice. Under option 2 the part is drawn by forward filtering, backward sampling
+    of the two-state chain with emission weights e."""
     log_alpha, log_z, path_log_joint, end, log_p = _pair_chain(e, merged, rho)
-    log_w = jnp.stack([path_log_joint(jnp.zeros_like(merged)),
-                       path_log_joint(jnp.ones_like(merged)), log_z])
     k_opt, k_path = jax.random.split(key)
     opt = jnp.where(evaluate, opt_given,
                     jax.random.categorical(k_opt, log_w).astype(jnp.int32))
@@ -159,15 +168,68 @@ def _run_stay_probability(merged, codes):
     return jnp.clip(1.0 - 1.0 / jnp.maximum(mean_run, 1.0), 0.5, 0.9999)
 
 
+def _half_stats(fam, y, mask, code):
+    """Per-sequence statistics ``[N, 2, ...]`` of the two halves (code 0 / 1; 2 = neither):
+    the family's plain ones, or with sequence offsets its per-sequence ones."""
+    if fam.concentration is None:
+        return jax.vmap(lambda y, m, c: _first_two(fam.stats(y[None], m[None], c[None], 3)))(
+            y, mask, code)
+    return jax.tree.map(lambda a: a[:, :2], fam.family.sequence_stats(y, mask, code, 3))
+
+
+def _half_params(fam, prior2, seq):
+    """Plug-in parameters of the two halves given per-sequence statistics (with sequence
+    offsets, of the shared parameters with the offsets integrated out)."""
+    if fam.concentration is None:
+        pooled = _tree_sum0(seq)
+    else:
+        pooled, _ = fam.family.offset_stats(seq, fam.concentration)
+    return fam.point(fam.posterior(prior2, pooled))
+
+
+def _half_log_likelihood(fam, params, own, whole, y, mask):
+    """``[n, T, 2]`` plug-in log-likelihoods of n sequences' frames under the two halves.
+
+    With sequence offsets each sequence is scored at its own offset of each half: the
+    conditional mean given its frames of that half (``own``, ``[n, 2, ...]``) where it has
+    frames of both halves, else, for both halves, given all its merged frames (``whole``,
+    ``[n, 1, ...]``). At the shared means alone a sequence at its own posture would be scored
+    at another sequence's, and every frame would pick the nearer half by hundreds of nats (the
+    split that keeps two drivers' states of one behaviour apart, say, would be far too
+    unlikely for their merge to be accepted); an offset from the few frames around an anchor
+    against one from all the frames would do the same."""
+    if fam.concentration is None:
+        return fam.log_likelihood(params, y, mask)
+    both = jnp.all(own.count > 0, axis=-1)  # [n]
+
+    def pick(o, w):
+        return jnp.where(both.reshape(both.shape + (1,) * (o.ndim - 1)), o, w)
+
+    seq = jax.tree.map(pick, own, whole)
+    offsets = fam.family.offset_mean(params, seq, fam.concentration)
+    return fam.family.offset_log_likelihood(params, offsets, y, mask)
+
+
+def _half_log_marginals(fam, prior2, seq):
+    """``[2]`` emission log marginal likelihoods of the two halves given per-sequence
+    statistics (with sequence offsets, the offsets integrated out, as in the target)."""
+    if fam.concentration is None:
+        pooled, log_norm = _tree_sum0(seq), 0.0
+    else:
+        pooled, log_norm = fam.family.offset_stats(seq, fam.concentration)
+    return fam.log_marginal(prior2, fam.posterior(prior2, pooled)) + log_norm
+
+
+def _whole_stats(fam, data, merged):
+    """Per-sequence statistics ``[N, 1, ...]`` of all merged frames."""
+    code = jnp.where(merged, 0, 2).astype(jnp.int32)
+    return jax.tree.map(lambda a: a[:, :1], _half_stats(fam, data.y, data.mask, code))
+
+
 def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
     the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them."""
     dtype = prior2.dof.dtype
-
-    def point(code):
-        stats = _first_two(fam.stats(data.y, data.mask, code, 3))
-        return fam.point(fam.posterior(prior2, stats))
-
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
     # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
     # one frame alone cannot fit a VAR.
@@ -181,9 +243,12 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
     near_a, near_b = around(anchor_a), around(anchor_b)
     seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
                       jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
+    whole = _whole_stats(fam, data, merged)
 
     def launch(code, _):
-        ll = fam.log_likelihood(point(code), data.y, data.mask)
+        seq = _half_stats(fam, data.y, data.mask, code)
+        ll = _half_log_likelihood(fam, _half_params(fam, prior2, seq), seq, whole, data.y,
+                                  data.mask)
         new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
         return jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32), None
 
@@ -191,49 +256,74 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
     return seeds, launched
 
 
-def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, evaluate,
-              x_given, opt_given):
+def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, launched,
+              evaluate, x_given, opt_given):
     """Sequential allocation of the merged frames (module docstring, step 3).
 
     merged [N, T]: frames of the feature to split; anchor_a / anchor_b [N, T] one-hot; codes
-    [N, T]: the provisional assignment that stands in for the sequences not yet visited.
+    [N, T]: the provisional assignment that stands in for the sequences not yet visited (and,
+    with sequence offsets, sets the visited sequence's own offsets); launched [N, T]: the
+    anchored 2-means assignment, whose part of each sequence represents option "both".
     Returns (x [N, T] True = second half, opt [N], log q).
     """
     num_seq, num_frames = merged.shape
     dtype = prior2.dof.dtype
     k_order, k_seq = jax.random.split(key)
-
-    def point(stats):
-        return fam.point(fam.posterior(prior2, stats))
-
     rho = _run_stay_probability(merged, jnp.where(codes == 1, 1, 0)).astype(dtype)
-    provisional = jax.vmap(lambda y, m, c: _first_two(fam.stats(y[None], m[None], c[None], 3)))(
-        data.y, data.mask, codes)
-
+    provisional = _half_stats(fam, data.y, data.mask, codes)
+    represent = _half_stats(fam, data.y, data.mask, launched)
+    whole = _whole_stats(fam, data, merged)
     order = jax.random.permutation(k_order, num_seq)
     keys = jax.random.split(k_seq, num_seq)
+
+    def row(tree, s):
+        return jax.tree.map(lambda a: a[s][None], tree)
 
     def visit(carry, inp):
         allocated, done, log_q = carry
         s, key_s = inp
-        pending = _tree_sum0(jax.tree.map(
-            lambda a: a * (~done).astype(a.dtype).reshape((-1,) + (1,) * (a.ndim - 1)),
-            provisional))
-        params = point(jax.tree.map(jnp.add, allocated, pending))
-        y_s, mask_s = data.y[s][None], data.mask[s][None]
-        ll = fam.log_likelihood(params, y_s, mask_s)[0]  # [T, 2]
-        e = jnp.where((data.usable[s] & merged[s])[:, None], ll, 0.0)
+        current = jax.tree.map(
+            lambda a, p: jnp.where(done.reshape((-1,) + (1,) * (a.ndim - 1)), a, p),
+            allocated, provisional)
+        y_s, mask_s, merged_s, whole_s = data.y[s][None], data.mask[s][None], merged[s], row(
+            whole, s)
+        ll = _half_log_likelihood(fam, _half_params(fam, prior2, current), row(provisional, s),
+                                  whole_s, y_s, mask_s)[0]
+        e = jnp.where((data.usable[s] & merged_s)[:, None], ll, 0.0)  # [T, 2]
         e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
         e = e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))
-        x_s, opt_s, lq = _allocate_sequence(key_s, e, merged[s], rho, evaluate, x_given[s],
-                                            opt_given[s])
-        code = jnp.where(merged[s], x_s.astype(jnp.int32), 2)
-        stats_s = _first_two(fam.stats(y_s, mask_s, code[None], 3))
-        allocated = jax.tree.map(jnp.add, allocated, stats_s)
+        # The options' weights: each one's chain probability times the collapsed predictive
+        # of the sequence's frames given the other sequences' (their parameters and, with
+        # offsets, this sequence's offsets integrated out), option "both" represented by its
+        # 2-means part. Plug-in likelihoods here would favour "both" by hundreds of nats in
+        # any sequence with some structure inside one behaviour (two fitted halves always
+        # beat one), and a merge whose reverse needs one half would never be accepted.
+        base = jax.tree.map(lambda a: a.at[s].set(0.0), current)
+        base_lm = jnp.sum(_half_log_marginals(fam, prior2, base))
+
+        def predictive(part):  # part: [1, 2, ...] this sequence's statistics of each half
+            with_s = jax.tree.map(lambda a, p: a.at[s].set(p[0]), base, part)
+            return jnp.sum(_half_log_marginals(fam, prior2, with_s)) - base_lm
+
+        none = jax.tree.map(jnp.zeros_like, whole_s)
+        x_rep = merged_s & (launched[s] == 1)
+        log_w = jnp.stack([
+            jnp.where(jnp.any(anchor_b[s]), -jnp.inf, predictive(
+                jax.tree.map(lambda w, o: jnp.concatenate([w, o], 1), whole_s, none))
+                + _path_log_prior(jnp.zeros_like(merged_s), merged_s, rho)),
+            jnp.where(jnp.any(anchor_a[s]), -jnp.inf, predictive(
+                jax.tree.map(lambda w, o: jnp.concatenate([o, w], 1), whole_s, none))
+                + _path_log_prior(jnp.ones_like(merged_s), merged_s, rho)),
+            predictive(row(represent, s)) + _path_log_prior(x_rep, merged_s, rho)])
+        x_s, opt_s, lq = _allocate_sequence(key_s, e, merged_s, rho, log_w, evaluate,
+                                            x_given[s], opt_given[s])
+        code = jnp.where(merged_s, x_s.astype(jnp.int32), 2)
+        stats_s = _half_stats(fam, y_s, mask_s, code[None])
+        allocated = jax.tree.map(lambda a, b: a.at[s].set(b[0]), allocated, stats_s)
         return (allocated, done.at[s].set(True),
                 log_q + jnp.where(in_s[s], lq, 0.0)), (x_s, opt_s)
 
-    zero_stats = jax.tree.map(lambda a: jnp.zeros_like(a[0]), provisional)
+    zero_stats = jax.tree.map(jnp.zeros_like, provisional)
     (_, _, log_q), (xs, opts) = lax.scan(
         visit, (zero_stats, jnp.zeros(num_seq, bool), jnp.zeros((), dtype)), (order, keys))
     x = jnp.zeros((num_seq, num_frames), bool).at[order].set(xs)
@@ -366,9 +456,9 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     use_launch = jax.random.uniform(k_mix) < 0.5
     first, second = jnp.where(use_launch, launched, seeds), jnp.where(use_launch, seeds, launched)
     x, opt, log_q1 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
-                               first, ~is_split, z == kb, opt_now)
+                               first, launched, ~is_split, z == kb, opt_now)
     _, _, log_q2 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
-                             second, True, x, opt)
+                             second, launched, True, x, opt)
     log_q = jnp.logaddexp(log_q1, log_q2) - jnp.log(2.0)
     f_split = (f_merged.at[:, ka].set(in_s & (opt != 1))
                .at[:, kb].set(in_s & (opt != 0)))

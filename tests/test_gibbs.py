@@ -4,12 +4,13 @@ import os
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming, relabel_first_appearance
 from models import emissions as em
-from models.bphmm import BPHMMConfig
+from models.bphmm import BPHMMConfig, FeatureMarkovChain
 from tests.problems import TINY, six_state_data, tiny_data
 
 REPO = Path(__file__).resolve().parent.parent
@@ -69,8 +70,20 @@ def test_outputs_and_arviz(recovery):
     assert res.samples["states"].dtype == np.int8
     summary = az.summary(idata, var_names=["stickiness", "ibp_mass"], kind="stats")
     assert list(summary.index) == ["stickiness", "ibp_mass"]
-    # log_likelihood is the forward marginal: it can only exceed log p(y, z | theta) terms.
-    assert np.all(res.stats["log_likelihood"].sum(-1) > res.stats["log_joint"])
+    # log_likelihood is the forward marginal log p(y_i | f_i, eta_i, theta) = log sum_z p(y_i, z):
+    # it exceeds the joint at the draw's own z, obs_log_lik + log p(z | F, eta). (Not
+    # log_joint, whose prior densities of the continuous sites can be above 1.)
+    s = res.samples
+
+    def log_p_states(f, eta, states):
+        return FeatureMarkovChain(f, eta, jnp.ones(states.shape, bool)).log_prob(states).sum()
+
+    log_pz = np.asarray(jax.vmap(jax.vmap(log_p_states))(
+        jnp.asarray(s["features"]), jnp.asarray(s["transition_weights"]),
+        jnp.asarray(s["states"]).astype(jnp.int32)))
+    joint = res.stats["obs_log_lik"] + log_pz
+    forward = res.stats["log_likelihood"].sum(-1)
+    assert np.all(forward >= joint - 1e-5 * np.abs(joint)), (forward - joint).min()
 
 
 def test_normalised_hamming():

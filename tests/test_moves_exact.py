@@ -83,6 +83,30 @@ def log_ml_chain(ys, xs, prior):
     return total
 
 
+def log_ml_offsets(ys, seq_ids, prior, concentration):
+    """log p(y_1, ..., y_n) of one state's frames with the mean, the variance and every
+    sequence's offset integrated out (Gaussian family with sequence offsets, D = 1).
+
+    Given sigma2 the frames are jointly normal with mean loc and covariance
+    sigma2 (I + [same sequence] / c + 1 / kappa) (offsets N(0, sigma2 / c), mean
+    N(loc, sigma2 / kappa)); sigma2 ~ InvGamma(dof / 2, scale / 2) makes that a multivariate
+    Student-t. Independent of the statistics the sampler uses.
+    """
+    loc, kappa, dof, scale = prior
+    ys, seq_ids = np.asarray(ys, float), np.asarray(seq_ids)
+    n = ys.size
+    if n == 0:
+        return 0.0
+    shape = (np.eye(n) + (seq_ids[:, None] == seq_ids[None, :]) / concentration
+             + 1.0 / kappa)
+    r = ys - loc
+    quad = r @ np.linalg.solve(shape, r)
+    a, b = dof / 2.0, scale / 2.0
+    return (special.gammaln(a + n / 2) - special.gammaln(a) - 0.5 * n * math.log(2 * math.pi)
+            - 0.5 * np.linalg.slogdet(shape)[1] + a * math.log(b)
+            - (a + n / 2) * math.log(b + quad / 2))
+
+
 def niw_posterior_1d(ys, prior):
     """Conjugate posterior (loc, kappa, dof, scale) of the Gaussian family given frames ys."""
     loc, kappa, dof, scale = prior
@@ -178,7 +202,11 @@ def pooled_chisquare(counts, probs, min_expected=5.0):
 
 
 def sm_problem(emission):
-    """N = 2 sequences, T = 3 frames, L = 3 features, D = 1; a masked frame (Gaussian)."""
+    """N = 2 sequences, T = 3 frames, L = 3 features, D = 1; a masked frame (Gaussian);
+    ``gaussian_offsets``: the Gaussian problem with sequence offsets (c = 0.5)."""
+    if emission == "gaussian_offsets":
+        y, mask, config, hyper = sm_problem("gaussian")
+        return y, mask, config.replace(sequence_effects=0.5), hyper
     # Anchor neighbourhoods of +-1 frame: narrower than the sequences, so the two provisional
     # assignments of the split proposal's mixture differ and both halves are exercised.
     common = {"num_features": 3, "emission": emission, "prior_dof": 4.0,
@@ -224,7 +252,10 @@ def collapsed_log_target(f, z, y, mask, config, hyper):
     prior = reference_prior(config)
     for k in range(num_feat):
         sel = usable & (z == k)
-        lp += log_ml_chain(y[sel], x[sel], prior)
+        if config.sequence_effects is None:
+            lp += log_ml_chain(y[sel], x[sel], prior)
+        else:  # the frames' sequences, in the order y[sel] lists them
+            lp += log_ml_offsets(y[sel], np.nonzero(sel)[0], prior, config.sequence_effects)
     return lp
 
 
@@ -302,7 +333,7 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     return p_full, p_summary, z_flow, rates
 
 
-@pytest.mark.parametrize("emission", ["gaussian", "ar"])
+@pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     num_draws = 200_000
     p_full, p_summary, z_flow, rates = split_merge_exact(emission, num_draws, seed=0)

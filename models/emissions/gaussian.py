@@ -262,11 +262,19 @@ def sequence_prior(prior: NIW, concentration) -> NIW:
 
 
 @jax.jit
+def offset_mean(params: GaussianParams, seq: GaussianStats, concentration) -> Array:
+    """``[N, K, D]`` conditional means of the offsets given (mean_k, cov_k) and the frames:
+    ``(sum_y - n mean_k) / (n + c)`` (0 where a sequence has no frame of the state)."""
+    return ((seq.sum_y - seq.count[..., None] * params.mean)
+            / (seq.count + concentration)[..., None])
+
+
+@jax.jit
 def offset_draw(key: Array, params: GaussianParams, seq: GaussianStats, concentration) -> Array:
     """``[N, K, D]`` offsets from their conditional given (mean_k, cov_k) and the frames:
     ``N((sum_y - n mean_k) / (n + c), cov_k / (n + c))``."""
     prec = seq.count + concentration  # [N, K]
-    loc = (seq.sum_y - seq.count[..., None] * params.mean) / prec[..., None]
+    loc = offset_mean(params, seq, concentration)
     eps = jax.random.normal(key, loc.shape, loc.dtype)
     chol = jnp.linalg.cholesky(params.cov)  # [K, D, D]
     return loc + jnp.einsum("kij,nkj->nki", chol, eps, precision=HIGHEST) / jnp.sqrt(
@@ -348,6 +356,10 @@ class GaussianFamily:
     def offset_stats(self, seq: GaussianStats, concentration) -> tuple[GaussianStats, Array]:
         """Pooled statistics with the offsets integrated out, and the ``[K]`` log normaliser."""
         return offset_stats(seq, concentration)
+
+    def offset_mean(self, params: GaussianParams, seq: GaussianStats, concentration) -> Array:
+        """``[N, K, D]`` conditional means of the offsets given the parameters and frames."""
+        return offset_mean(params, seq, concentration)
 
     def offset_draw(self, key: Array, params: GaussianParams, seq: GaussianStats,
                     concentration) -> Array:

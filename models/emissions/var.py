@@ -349,12 +349,19 @@ def offset_stats(seq: ARSequenceStats, concentration) -> tuple[ARStats, Array]:
 
 
 @jax.jit
+def offset_mean(params: ARParams, seq: ARSequenceStats, concentration) -> Array:
+    """``[N, K, D]`` conditional means of the offsets given (coef_k, cov_k) and the frames:
+    ``(s_y - coef_k s_x) / (n + c)`` (0 where a sequence has no frame of the state)."""
+    resid = seq.sum_y - jnp.einsum("kdp,nkp->nkd", params.coef, seq.sum_x, precision=HIGHEST)
+    return resid / (seq.count + concentration)[..., None]
+
+
+@jax.jit
 def offset_draw(key: Array, params: ARParams, seq: ARSequenceStats, concentration) -> Array:
     """``[N, K, D]`` offsets from their conditional given (coef_k, cov_k) and the frames:
     ``N((s_y - coef_k s_x) / (n + c), cov_k / (n + c))``."""
     prec = seq.count + concentration  # [N, K]
-    resid = seq.sum_y - jnp.einsum("kdp,nkp->nkd", params.coef, seq.sum_x, precision=HIGHEST)
-    loc = resid / prec[..., None]
+    loc = offset_mean(params, seq, concentration)
     eps = jax.random.normal(key, loc.shape, loc.dtype)
     chol = jnp.linalg.cholesky(params.cov)
     return loc + jnp.einsum("kij,nkj->nki", chol, eps, precision=HIGHEST) / jnp.sqrt(
@@ -478,6 +485,10 @@ class VARFamily:
     def offset_stats(self, seq: ARSequenceStats, concentration) -> tuple[ARStats, Array]:
         """Pooled statistics with the offsets integrated out, and the ``[K]`` log normaliser."""
         return offset_stats(seq, concentration)
+
+    def offset_mean(self, params: ARParams, seq: ARSequenceStats, concentration) -> Array:
+        """``[N, K, D]`` conditional means of the offsets given the parameters and frames."""
+        return offset_mean(params, seq, concentration)
 
     def offset_draw(self, key: Array, params: ARParams, seq: ARSequenceStats,
                     concentration) -> Array:
