@@ -13,7 +13,8 @@ One chain on one of two data sets:
 
 then, at its last draw:
 
-1. each move's tries and accepts over the kept sweeps;
+1. each move's tries and accepts over the kept sweeps, and each used state's frames per
+   sequence with the true labels it covers;
 2. for every pair of used states, the change in the collapsed log posterior
    ``log p(F, z | y, hyperparameters)`` from merging them
    (:func:`inference.split_merge.collapsed_pair_log_target`), the best ``--pairs`` printed;
@@ -166,6 +167,12 @@ def main(argv=None):
 
     zn = np.asarray(z)
     used = [k for k in range(num_feat) if np.any((zn == k) & m)]
+    print("states at the last draw (frames per sequence; the true labels it covers):")
+    for k in used:
+        labels, n = np.unique(np.asarray(truth)[(zn == k) & m], return_counts=True)
+        top = ", ".join(f"{lab}: {c / n.sum():.2f}" for lab, c in
+                        sorted(zip(labels.tolist(), n), key=lambda t: -t[1])[:3])
+        print(f"  {k:2d}: {np.sum((zn == k) & m, 1).tolist()}  {{{top}}}")
     gains = sorted(((float(gain(a, b)), a, b) for i, a in enumerate(used) for b in used[i + 1:]),
                    reverse=True)
     rng = np.random.default_rng(args.seed)

@@ -187,27 +187,31 @@ def _half_params(fam, prior2, seq):
     return fam.point(fam.posterior(prior2, pooled))
 
 
-def _half_log_likelihood(fam, params, own, whole, y, mask):
+def _half_log_likelihood(fam, params, own, shared, y, mask):
     """``[n, T, 2]`` plug-in log-likelihoods of n sequences' frames under the two halves.
 
-    With sequence offsets each sequence is scored at its own offset of each half: the
-    conditional mean given its frames of that half (``own``, ``[n, 2, ...]``) where it has
-    frames of both halves, else, for both halves, given all its merged frames (``whole``,
-    ``[n, 1, ...]``). At the shared means alone a sequence at its own posture would be scored
-    at another sequence's, and every frame would pick the nearer half by hundreds of nats (the
-    split that keeps two drivers' states of one behaviour apart, say, would be far too
-    unlikely for their merge to be accepted); an offset from the few frames around an anchor
-    against one from all the frames would do the same."""
+    With sequence offsets each sequence is scored at offsets of its own: where it has frames
+    of both halves (``own``, ``[n, 2, ...]``), each half's conditional mean given them; else
+    one offset for both halves, ``shared`` ``[n, 1, D]`` (:func:`_shared_offsets`), so the
+    halves still differ as their shared parameters do (two behaviours at one driver's posture).
+    At the shared parameters alone a sequence at its own posture would be scored at another
+    sequence's, and every frame would pick the nearer half by hundreds of nats."""
     if fam.concentration is None:
         return fam.log_likelihood(params, y, mask)
     both = jnp.all(own.count > 0, axis=-1)  # [n]
-
-    def pick(o, w):
-        return jnp.where(both.reshape(both.shape + (1,) * (o.ndim - 1)), o, w)
-
-    seq = jax.tree.map(pick, own, whole)
-    offsets = fam.family.offset_mean(params, seq, fam.concentration)
+    offsets = jnp.where(both[:, None, None],
+                        fam.family.offset_mean(params, own, fam.concentration), shared)
     return fam.family.offset_log_likelihood(params, offsets, y, mask)
+
+
+def _shared_offsets(fam, prior2, whole):
+    """``[N, 1, D]`` each sequence's offset of the merged state: its conditional mean given all
+    the sequence's merged frames (``whole``) at the merged state's plug-in parameters; None
+    without sequence offsets."""
+    if fam.concentration is None:
+        return None
+    merged_params = _half_params(fam, jax.tree.map(lambda a: a[:1], prior2), whole)
+    return fam.family.offset_mean(merged_params, whole, fam.concentration)
 
 
 def _half_log_marginals(fam, prior2, seq):
@@ -243,11 +247,11 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
     near_a, near_b = around(anchor_a), around(anchor_b)
     seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
                       jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
-    whole = _whole_stats(fam, data, merged)
+    shared = _shared_offsets(fam, prior2, _whole_stats(fam, data, merged))
 
     def launch(code, _):
         seq = _half_stats(fam, data.y, data.mask, code)
-        ll = _half_log_likelihood(fam, _half_params(fam, prior2, seq), seq, whole, data.y,
+        ll = _half_log_likelihood(fam, _half_params(fam, prior2, seq), seq, shared, data.y,
                                   data.mask)
         new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
         return jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32), None
@@ -273,6 +277,7 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
     provisional = _half_stats(fam, data.y, data.mask, codes)
     represent = _half_stats(fam, data.y, data.mask, launched)
     whole = _whole_stats(fam, data, merged)
+    shared = _shared_offsets(fam, prior2, whole)
     order = jax.random.permutation(k_order, num_seq)
     keys = jax.random.split(k_seq, num_seq)
 
@@ -288,7 +293,7 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
         y_s, mask_s, merged_s, whole_s = data.y[s][None], data.mask[s][None], merged[s], row(
             whole, s)
         ll = _half_log_likelihood(fam, _half_params(fam, prior2, current), row(provisional, s),
-                                  whole_s, y_s, mask_s)[0]
+                                  None if shared is None else shared[s][None], y_s, mask_s)[0]
         e = jnp.where((data.usable[s] & merged_s)[:, None], ll, 0.0)  # [T, 2]
         e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
         e = e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))

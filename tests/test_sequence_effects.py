@@ -449,3 +449,45 @@ def test_geweke_with_sequence_offsets_long():
     names = STAT_NAMES + ("offset_mean", "offset_abs", "log_concentration")
     bad = {n: round(float(s), 2) for n, s in zip(names, z) if abs(s) > 4.0}
     assert not bad, f"Geweke z-scores beyond 4.0: {bad}"
+
+
+def test_per_driver_duplicates_merge():
+    """Three drivers, each at a posture of its own (offsets of 2-3 noise deviations), half of
+    each sequence behaviour A and half B. A is one feature; B is feature 2 in sequence 0 and
+    feature 1 in the others: one behaviour split by driver, which the offsets should absorb.
+    The collapsed posterior prefers the merge (checked), and twenty split-merge tries make it
+    in most of 200 independent runs: the reverse split, which must give each driver's frames
+    wholly to one half, is scored with each driver's own offsets."""
+    from inference import split_merge as sm
+
+    rng = np.random.default_rng(0)
+    num_seq, num_frames, num_feat, num_runs = 3, 60, 4, 200
+    posture = np.array([[0.0, 0.0], [0.8, -0.6], [-0.7, 0.9]])
+    b = np.zeros((num_seq, num_frames), bool)
+    b[:, num_frames // 2:] = True
+    means = np.where(b[..., None], [2.0, 0.0], [-2.0, 0.0]) + posture[:, None, :]
+    y = means + 0.3 * rng.normal(size=(num_seq, num_frames, 2))
+    config = BPHMMConfig(num_features=num_feat, sequence_effects=0.15, num_split_merge=20)
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y), jnp.ones((num_seq, num_frames), bool))
+    prior1 = fam.prior(data, 1)
+    f = jnp.asarray([[1, 0, 1, 0], [1, 1, 0, 0], [1, 1, 0, 0]], bool)
+    z = jnp.asarray(np.where(b, np.where(np.arange(num_seq)[:, None] == 0, 2, 1), 0), jnp.int32)
+    hyper = jnp.asarray(1.0), jnp.asarray(10.0), jnp.asarray(2.0)
+
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    f_merged, z_merged = f.at[:, 1].set(f[:, 1] | f[:, 2]).at[:, 2].set(False), jnp.where(
+        z == 2, 1, z)
+    gain = (sm.collapsed_pair_log_target(f_merged, z_merged, 1, 2, data, prior2, fam, *hyper)
+            - sm.collapsed_pair_log_target(f, z, 1, 2, data, prior2, fam, *hyper))
+    assert gain > 5.0, gain  # the model wants the merge
+
+    def run(key):
+        return sm.split_merge(key, f, z, data, prior1, fam, config, *hyper)[1:]
+
+    z1, counts = map(np.asarray, jax.jit(jax.vmap(run))(
+        jax.random.split(jax.random.PRNGKey(3), num_runs)))
+    merged = np.mean([len(np.unique(zr[b])) == 1 and len(np.unique(zr[~b])) == 1
+                      and len(np.unique(zr)) == 2 for zr in z1])
+    # Observed 0.99; 0.0 when the allocation scored every driver at the shared means.
+    assert merged >= 0.5, (merged, float(gain), counts.sum(0))
