@@ -230,9 +230,10 @@ def _whole_stats(fam, data, merged):
     return jax.tree.map(lambda a: a[:, :1], _half_stats(fam, data.y, data.mask, code))
 
 
-def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
+def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None):
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
-    the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them."""
+    the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them
+    (``shared``: :func:`_shared_offsets`, when the caller has them)."""
     dtype = prior2.dof.dtype
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
     # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
@@ -247,7 +248,8 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
     near_a, near_b = around(anchor_a), around(anchor_b)
     seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
                       jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
-    shared = _shared_offsets(fam, prior2, _whole_stats(fam, data, merged))
+    if shared is None:
+        shared = _shared_offsets(fam, prior2, _whole_stats(fam, data, merged))
 
     def launch(code, _):
         seq = _half_stats(fam, data.y, data.mask, code)
@@ -261,23 +263,27 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config):
 
 
 def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, launched,
-              evaluate, x_given, opt_given):
+              evaluate, x_given, opt_given, *, inputs=None):
     """Sequential allocation of the merged frames (module docstring, step 3).
 
     merged [N, T]: frames of the feature to split; anchor_a / anchor_b [N, T] one-hot; codes
     [N, T]: the provisional assignment that stands in for the sequences not yet visited (and,
     with sequence offsets, sets the visited sequence's own offsets); launched [N, T]: the
-    anchored 2-means assignment, whose part of each sequence represents option "both".
+    anchored 2-means assignment, whose part of each sequence represents option "both";
+    inputs: (:func:`_half_stats` of codes and of launched, :func:`_whole_stats`,
+    :func:`_shared_offsets`) when the caller has them.
     Returns (x [N, T] True = second half, opt [N], log q).
     """
     num_seq, num_frames = merged.shape
     dtype = prior2.dof.dtype
     k_order, k_seq = jax.random.split(key)
     rho = _run_stay_probability(merged, jnp.where(codes == 1, 1, 0)).astype(dtype)
-    provisional = _half_stats(fam, data.y, data.mask, codes)
-    represent = _half_stats(fam, data.y, data.mask, launched)
-    whole = _whole_stats(fam, data, merged)
-    shared = _shared_offsets(fam, prior2, whole)
+    if inputs is None:
+        whole = _whole_stats(fam, data, merged)
+        inputs = (_half_stats(fam, data.y, data.mask, codes),
+                  _half_stats(fam, data.y, data.mask, launched), whole,
+                  _shared_offsets(fam, prior2, whole))
+    provisional, represent, whole, shared = inputs
     order = jax.random.permutation(k_order, num_seq)
     keys = jax.random.split(k_seq, num_seq)
 
@@ -457,13 +463,25 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     # et al.; good at recreating any split of one behaviour, so duplicates can merge) or the
     # anchored 2-means launch (good at separating two behaviours). Both share the visiting
     # order (same key); the split is drawn from one and scored under both.
-    seeds, launched = _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config)
+    # One pass over the frames for each set of statistics, shared by both allocations.
+    whole = _whole_stats(fam, data, merged)
+    shared = _shared_offsets(fam, prior2, whole)
+    seeds, launched = _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config,
+                                         shared=shared)
+    seed_stats, launch_stats = (_half_stats(fam, data.y, data.mask, c) for c in (seeds, launched))
     use_launch = jax.random.uniform(k_mix) < 0.5
+
+    def pick(a, b):
+        return jax.tree.map(lambda u, v: jnp.where(use_launch, u, v), a, b)
+
     first, second = jnp.where(use_launch, launched, seeds), jnp.where(use_launch, seeds, launched)
-    x, opt, log_q1 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
-                               first, launched, ~is_split, z == kb, opt_now)
-    _, _, log_q2 = _allocate(k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
-                             second, launched, True, x, opt)
+    x, opt, log_q1 = _allocate(
+        k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b, first, launched,
+        ~is_split, z == kb, opt_now,
+        inputs=(pick(launch_stats, seed_stats), launch_stats, whole, shared))
+    _, _, log_q2 = _allocate(
+        k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b, second, launched, True, x,
+        opt, inputs=(pick(seed_stats, launch_stats), launch_stats, whole, shared))
     log_q = jnp.logaddexp(log_q1, log_q2) - jnp.log(2.0)
     f_split = (f_merged.at[:, ka].set(in_s & (opt != 1))
                .at[:, kb].set(in_s & (opt != 0)))
