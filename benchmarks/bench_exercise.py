@@ -18,9 +18,15 @@ split-merge moves reach Hamming 0.2-0.35 on the real recordings (Hughes et al. 2
 2014); these data are generated, so the numbers compare versions, not papers.
 
 Measured (``--seeds 3``, defaults otherwise; 2-core CPU shared with other jobs, 3-6 min a
-run; R-hat is the largest over the seeds)::
+run; R-hat is the largest over the seeds). Today's sampler, whose split-merge allocation
+weighs each sequence's options by the collapsed predictive of its frames (with offsets, at
+each recording's own offsets; ``inference.split_merge``), against the one before it::
 
     | version | states >= 1% (truth) | Hamming             | mean  | R-hat K / obs_ll |
+    | no_bias | 19/25/17 (12/12/12)  | 0.257/0.351/0.193   | 0.267 | 2.62 / 1.10      |
+    | bias    | 23/22/16 (12/12/12)  | 0.339/0.291/0.164   | 0.264 | 8.48 / 1.82      |
+    | offsets | 14/20/13 (12/12/12)  | 0.112/0.252/0.087   | 0.150 | 2.54 / 2.46      |
+    before:
     | no_bias | 25/26/21 (12/12/12)  | 0.408/0.442/0.281   | 0.377 | 4.23 / 1.94      |
     | bias    | 22/23/20 (12/12/12)  | 0.330/0.332/0.291   | 0.318 | >100 / 1.83      |
     | offsets | 18/19/15 (12/12/12)  | 0.177/0.210/0.121   | 0.169 | 7.61 / 2.24      |
@@ -31,7 +37,7 @@ counted per exercise and person); with them most do not, and what is left is spl
 at ~0.01: offsets of the intercept are large against the innovation covariance of smooth
 motion. The chains still disagree on the number of states (R-hat > 1.1 in every version).
 
-Why the split-merge move does not clean this up (``bias``, seed 0, one chain, 300 + 200
+Why the split-merge move did not clean this up before (``bias``, seed 0, one chain, 300 + 200
 sweeps, Hamming 0.307, 21 states with >= 1% of the frames): in the last 200 sweeps it accepted
 0 of 224 merges and 1 of 176 splits. At the last draw, merging a pair of states raises the
 collapsed log posterior log p(F, z | y, hyperparameters) by +46.9 nats for two states of one
@@ -57,7 +63,12 @@ the invariance test passed) changed nothing (0 of 224 merges, Hamming 0.307), so
 confidence does not come from the emission weights alone. The next suspects are the two-state
 chain's stay probability (clipped to [0.5, 0.9999], so each switch that the current split has
 and the proposal does not costs up to 9 nats) and the per-sequence choice of (f_ika, f_ikb).
-Restricted Gibbs scans for the reverse split (Jain and Neal 2004) avoid both.
+Restricted Gibbs scans for the reverse split (Jain and Neal 2004) avoid both. It was the
+per-sequence choice: the options were weighed by plug-in likelihoods, under which two fitted
+halves beat one by hundreds of nats in any sequence with some structure inside a behaviour,
+so a merge whose reverse needs one half in some sequence was never accepted. Weighing them
+by the collapsed predictive (the table above) took the driver testbed's reverse splits from
+log q -29000 to about -1 (``benchmarks/bphmm_blocks.py`` docstring).
 
 Each run has a process of its own (spawned; as in ``bench_bphmm --mode mixing``), sharing a
 persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.

@@ -129,30 +129,39 @@ def _pair_chain(e, merged, rho):
     return log_alpha, log_z, path_log_joint, end, log_p
 
 
-def _allocate_sequence(key, e, merged, rho, log_w, evaluate, x_given, opt_given):
+def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt_given):
     """Option (0: a only, 1: b only, 2: both; log weights ``log_w`` [3]) and part x [T]
     (True = b) of one sequence, with the log probability of the choice; in evaluate mode, of
     the given choice. Under option 2 the part is drawn by forward filtering, backward sampling
-    of the two-state chain with emission weights e."""
-    log_alpha, log_z, path_log_joint, end, log_p = _pair_chain(e, merged, rho)
+    of the two-state chain with emission weights ``emission()`` [T, 2]; the other options
+    need neither those weights nor the two passes over the frames (most sequences of most
+    tries), so they run only under option 2."""
     k_opt, k_path = jax.random.split(key)
     opt = jnp.where(evaluate, opt_given,
                     jax.random.categorical(k_opt, log_w).astype(jnp.int32))
-    u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
 
-    def bwd(nxt, inp):
-        la, m_t, u_t, end_t = inp
-        logits = jnp.where(end_t, la, la + log_p[:, nxt])
-        x_t = m_t & (u_t < jnp.exp(logits[1] - logsumexp(logits)))
-        return x_t.astype(jnp.int32), x_t
+    def both(_):
+        e = emission()
+        log_alpha, log_z, path_log_joint, end, log_p = _pair_chain(e, merged, rho)
+        u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
 
-    _, sampled = lax.scan(bwd, jnp.zeros((), jnp.int32), (log_alpha, merged, u, end),
-                          reverse=True)
-    path = jnp.where(opt == 2, sampled, opt == 1) & merged
-    path = jnp.where(evaluate, x_given & merged, path)
-    log_q = (log_w[opt] - logsumexp(log_w)
-             + jnp.where(opt == 2, path_log_joint(path) - log_z, 0.0))
-    return path, opt, log_q
+        def bwd(nxt, inp):
+            la, m_t, u_t, end_t = inp
+            logits = jnp.where(end_t, la, la + log_p[:, nxt])
+            x_t = m_t & (u_t < jnp.exp(logits[1] - logsumexp(logits)))
+            return x_t.astype(jnp.int32), x_t
+
+        _, sampled = lax.scan(bwd, jnp.zeros((), jnp.int32), (log_alpha, merged, u, end),
+                              reverse=True)
+        path = jnp.where(evaluate, x_given, sampled) & merged
+        return path, path_log_joint(path) - log_z
+
+    def single(_):
+        path = jnp.where(evaluate, x_given, opt == 1) & merged
+        return path, jnp.zeros((), log_w.dtype)
+
+    path, log_q_path = lax.cond(opt == 2, both, single, None)
+    return path, opt, log_w[opt] - logsumexp(log_w) + log_q_path
 
 
 def _run_stay_probability(merged, codes):
@@ -298,11 +307,14 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
             allocated, provisional)
         y_s, mask_s, merged_s, whole_s = data.y[s][None], data.mask[s][None], merged[s], row(
             whole, s)
-        ll = _half_log_likelihood(fam, _half_params(fam, prior2, current), row(provisional, s),
-                                  None if shared is None else shared[s][None], y_s, mask_s)[0]
-        e = jnp.where((data.usable[s] & merged_s)[:, None], ll, 0.0)  # [T, 2]
-        e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
-        e = e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))
+        def emission():  # [T, 2]
+            ll = _half_log_likelihood(fam, _half_params(fam, prior2, current),
+                                      row(provisional, s),
+                                      None if shared is None else shared[s][None], y_s, mask_s)[0]
+            e = jnp.where((data.usable[s] & merged_s)[:, None], ll, 0.0)
+            e = e.at[:, 1].set(jnp.where(anchor_a[s], -jnp.inf, e[:, 1]))
+            return e.at[:, 0].set(jnp.where(anchor_b[s], -jnp.inf, e[:, 0]))
+
         # The options' weights: each one's chain probability times the collapsed predictive
         # of the sequence's frames given the other sequences' (their parameters and, with
         # offsets, this sequence's offsets integrated out), option "both" represented by its
@@ -326,7 +338,7 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
                 jax.tree.map(lambda w, o: jnp.concatenate([o, w], 1), whole_s, none))
                 + _path_log_prior(jnp.ones_like(merged_s), merged_s, rho)),
             predictive(row(represent, s)) + _path_log_prior(x_rep, merged_s, rho)])
-        x_s, opt_s, lq = _allocate_sequence(key_s, e, merged_s, rho, log_w, evaluate,
+        x_s, opt_s, lq = _allocate_sequence(key_s, emission, merged_s, rho, log_w, evaluate,
                                             x_given[s], opt_given[s])
         code = jnp.where(merged_s, x_s.astype(jnp.int32), 2)
         stats_s = _half_stats(fam, y_s, mask_s, code[None])
