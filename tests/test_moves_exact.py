@@ -335,7 +335,9 @@ def split_merge_exact(emission, num_draws, seed, move=None):
 
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
-    num_draws = 200_000
+    # With offsets the mutation c -> 2c of the reference fails at 200 000 draws with
+    # p = 5e-67, so half as many keep the default run's budget.
+    num_draws = 100_000 if emission == "gaussian_offsets" else 200_000
     p_full, p_summary, z_flow, rates = split_merge_exact(emission, num_draws, seed=0)
     # The posterior is far from uniform over its 2916 states, and the move does move.
     assert rates["max_prob"] > 20.0 / rates["num_states"]

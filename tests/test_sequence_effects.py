@@ -456,12 +456,12 @@ def test_per_driver_duplicates_merge():
     each sequence behaviour A and half B. A is one feature; B is feature 2 in sequence 0 and
     feature 1 in the others: one behaviour split by driver, which the offsets should absorb.
     The collapsed posterior prefers the merge (checked), and twenty split-merge tries make it
-    in most of 200 independent runs: the reverse split, which must give each driver's frames
+    in most of 100 independent runs: the reverse split, which must give each driver's frames
     wholly to one half, is scored with each driver's own offsets."""
     from inference import split_merge as sm
 
     rng = np.random.default_rng(0)
-    num_seq, num_frames, num_feat, num_runs = 3, 60, 4, 200
+    num_seq, num_frames, num_feat, num_runs = 3, 60, 4, 100
     posture = np.array([[0.0, 0.0], [0.8, -0.6], [-0.7, 0.9]])
     b = np.zeros((num_seq, num_frames), bool)
     b[:, num_frames // 2:] = True
@@ -489,5 +489,6 @@ def test_per_driver_duplicates_merge():
         jax.random.split(jax.random.PRNGKey(3), num_runs)))
     merged = np.mean([len(np.unique(zr[b])) == 1 and len(np.unique(zr[~b])) == 1
                       and len(np.unique(zr)) == 2 for zr in z1])
-    # Observed 0.99; 0.0 when the allocation scored every driver at the shared means.
+    # Observed 0.99 (200 runs); 0.0 when the allocation scored every driver at the shared
+    # means. 0.5 is 10 binomial standard deviations below 0.99 at n = 100.
     assert merged >= 0.5, (merged, float(gain), counts.sum(0))
