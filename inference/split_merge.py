@@ -186,14 +186,17 @@ def _half_stats(fam, y, mask, code):
     return jax.tree.map(lambda a: a[:, :2], fam.family.sequence_stats(y, mask, code, 3))
 
 
-def _half_params(fam, prior2, seq):
-    """Plug-in parameters of the two halves given per-sequence statistics (with sequence
-    offsets, of the shared parameters with the offsets integrated out)."""
+def _pool(fam, seq):
+    """Per-sequence statistics -> (statistics of the shared parameters, log normaliser):
+    their sums, or with sequence offsets the pooled ones with the offsets integrated out."""
     if fam.concentration is None:
-        pooled = _tree_sum0(seq)
-    else:
-        pooled, _ = fam.family.offset_stats(seq, fam.concentration)
-    return fam.point(fam.posterior(prior2, pooled))
+        return _tree_sum0(seq), 0.0
+    return fam.family.offset_stats(seq, fam.concentration)
+
+
+def _half_params(fam, prior2, seq):
+    """Plug-in parameters of the two halves given per-sequence statistics."""
+    return fam.point(fam.posterior(prior2, _pool(fam, seq)[0]))
 
 
 def _half_log_likelihood(fam, params, own, shared, y, mask):
@@ -226,10 +229,7 @@ def _shared_offsets(fam, prior2, whole):
 def _half_log_marginals(fam, prior2, seq):
     """``[2]`` emission log marginal likelihoods of the two halves given per-sequence
     statistics (with sequence offsets, the offsets integrated out, as in the target)."""
-    if fam.concentration is None:
-        pooled, log_norm = _tree_sum0(seq), 0.0
-    else:
-        pooled, log_norm = fam.family.offset_stats(seq, fam.concentration)
+    pooled, log_norm = _pool(fam, seq)
     return fam.log_marginal(prior2, fam.posterior(prior2, pooled)) + log_norm
 
 
