@@ -117,13 +117,16 @@ c = 0.2, seed 0, same command, rows in the JSON of that run only)::
     partner law by merge gain             0.118   5.88   2.28   7.22   (three chains ~21100)
     + own offsets, collapsed options      0.118   2.83   1.74   2.76   0.120 0.107 0.109 0.119
     + one offset where a half is empty    0.194   1.26   1.65   1.71   0.194 0.107 0.193 0.119
+      the same, seed 1                    0.110   3.09   1.46   1.39   0.114 0.110 0.112 0.111
 
 Every behaviour's per-driver states now merge (before, the reverse split of a +249-nat merge
 of driver 0's state into drivers 1-3's had log q -29000 to -62000; now -1 to -128). In the
 last version two chains hold phone and console in one state; their collapsed log posteriors
 (20957, 21045) are below the others' (21191, 21101), yet splitting that state along the true
 labels alone lowers it by 255 nats (chain 0's last draw): the better mode also moves phone
-and console frames between three other states, which no single split or merge does.
+and console frames between three other states, which no single split or merge does. At seed
+1 every chain has one main state per behaviour (81-92% of its frames) and the chains differ
+only in their transient travel states (8 or 9 states; collapsed log posteriors 20113-20140).
 
 Commands (each appends to its JSON)::
 
