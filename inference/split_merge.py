@@ -507,8 +507,13 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     # enters the ratio; the current z is one of the two, so the second anchor's law needs one
     # more evaluation, at the other.
     # The other configuration's statistics from the current ones: a merge pools kb into ka,
-    # a split moves its second part (one pass over the frames for one state) from ka to kb.
-    part = _partner_stats(fam, data, jnp.where(merged & x, 0, 1), 1)
+    # a split moves its second part (one pass over the frames for one state, made only on a
+    # split: a merge does not read it) from ka to kb.
+    def second_part():
+        return _partner_stats(fam, data, jnp.where(merged & x, 0, 1), 1)
+
+    part = lax.cond(is_split, second_part, lambda: jax.tree.map(
+        lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(second_part)))
     axis = _state_axis(fam)
 
     def other(a, p):
