@@ -193,8 +193,8 @@ def persistent_per_draw(states, block, num_frames, mask, epoch_frames) -> np.nda
 
 def last_draw_collapsed(fit, config, y, mask) -> list:
     """log p(F, z | y, hyperparameters) of each chain's last draw, every continuous variable
-    integrated out (as benchmarks/bphmm_posterior_check.py), at that draw's hyperparameters
-    and at the config's values: [C] pairs (own, fixed)."""
+    integrated out (:func:`inference.sweep.collapsed_log_posterior`), at that draw's
+    hyperparameters and at the config's values: [C] pairs (own, fixed)."""
     import jax.numpy as jnp
 
     from inference import sweep as sw
@@ -203,33 +203,19 @@ def last_draw_collapsed(fit, config, y, mask) -> list:
     data = sw.make_data(fam, jnp.asarray(y), jnp.asarray(mask))
     fixed = {"transition_concentration": config.transition_concentration,
              "stickiness": config.stickiness, "ibp_mass": config.ibp_mass}
-    prior = None
+    prior = fam.prior(data, config.num_features)
     out = []
     for c in range(fit.samples["states"].shape[0]):
         f = jnp.asarray(np.asarray(fit.samples["features"])[c, -1].astype(bool))
         z = jnp.asarray(np.asarray(fit.samples["states"])[c, -1].astype(np.int32))
-        num_feat = f.shape[1]
-        if prior is None:
-            prior = fam.prior(data, num_feat)
-        counts = sw.transition_counts(z, data.extent, num_feat, data.y.dtype)
         fam_c = fam
         if "sequence_effects" in fit.samples:  # offsets integrated out at the draw's c
             fam_c = fam.with_concentration(float(fit.samples["sequence_effects"][c, -1]))
-        stats, log_norm = fam_c.state_stats(data.y, data.mask, z, num_feat)
-        post = fam.posterior(prior, stats)
-        emis = float(jnp.sum(fam.log_marginal(prior, post)))
-        if log_norm is not None:
-            emis += float(jnp.sum(log_norm))
         own = {k: float(np.asarray(fit.samples[k])[c, -1]) if k in fit.samples else v
                for k, v in fixed.items()}
-        pair = []
-        for h in (own, fixed):
-            trans = jnp.sum(sw.transition_log_marginal(counts, f, h["transition_concentration"],
-                                                       h["stickiness"]))
-            feat = jnp.sum(sw.feature_log_marginal(jnp.sum(f, 0), f.shape[0], h["ibp_mass"],
-                                                   num_feat))
-            pair.append(round(float(trans + feat) + emis, 1))
-        out.append(pair)
+        out.append([round(float(sum(sw.collapsed_log_posterior(
+            f, z, data, fam_c, prior, h["transition_concentration"], h["stickiness"],
+            h["ibp_mass"]))), 1) for h in (own, fixed)])
     return out
 
 
@@ -247,8 +233,7 @@ def one_run(spec: dict) -> dict:
         jax.config.update("jax_compilation_cache_dir", spec["jax_cache"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    testbed = (driving.TestbedConfig() if spec["easy"]
-               else driving.TestbedConfig(wobble_tau_s=0.5, travel_s=0.1))
+    testbed = testbed_config(spec)
     # The pipeline's keys (experiments.pipeline.run_pipeline).
     k_demo, k_fit = jax.random.split(jax.random.PRNGKey(spec["seed"]), 7)[:2]
     demos = driving.demonstrations(k_demo, testbed, spec["sequences"], spec["frames"])
@@ -319,6 +304,9 @@ def one_run(spec: dict) -> dict:
         row["rhat"] = {"num_active_states": rhat_of(fit.stats["num_active_states"]),
                        "obs_log_lik": rhat_of(fit.stats["obs_log_lik"]),
                        "num_persistent_states": rhat_of(persistent)}
+        # The point segmentation's chain (BPHMMResult.point_from) and the chains' ranking.
+        row["point_from"], row["point_chain"] = fit.point_from, fit.point_chain
+        row["chain_log_posterior_mean"] = fit.chain_log_posterior().mean(1).round(1).tolist()
         for c, res in enumerate(chains):
             res["persistent_counts"] = {int(v): int(n) for v, n in
                                         zip(*np.unique(persistent[c], return_counts=True))}
@@ -333,7 +321,8 @@ def fmt_row(r: dict) -> str:
     sweeps = f"{r['warmup']}+{r['samples']}x{r['chains']}"
     options = ",".join([r["coef_prior"] if r["model"] != "gaussian" else "",
                         "" if r["cov_from"] == "auto" else f"cov={r['cov_from']}",
-                        "default-testbed" if r["easy"] else ""]
+                        "default-testbed" if r["easy"] else
+                        (f"testbed={r['testbed']}" if r.get("testbed") else "")]
                        + [f"{k}={v}" for k, v in r.get("extra", {}).items()]).strip(",")
     options = ",".join(o for o in options.split(",") if o) or "-"
     return (f"{r['block']:>5} {r['model']:>8} {options:>18} {r['seed']:>4} {sweeps:>12} "
@@ -345,6 +334,23 @@ def fmt_row(r: dict) -> str:
 HEADER = (f"{'block':>5} {'model':>8} {'options':>18} {'seed':>4} {'sweeps':>12} {'states':>6} "
           f"{'>=1%':>6} {'>=60f':>6} {'Hamming':>8} {'Rhat_K':>7} {'Rhat_ll':>7} {'Rhat_P':>7} "
           f"{'wall_s':>7}  last-draw Hamming per chain")
+
+
+def testbed_config(spec):
+    """The run's TestbedConfig: "default" (``--easy``), "harder" (issue 10's original harder
+    settings: the clean profile with ``wobble_tau_s=0.5, travel_s=0.1``) or "realistic_travel01"
+    (the realistic default with ``travel_s=0.1``; what ``TestbedConfig(wobble_tau_s=0.5,
+    travel_s=0.1)`` means since the realistic profile became the default)."""
+    from models import driving
+
+    name = spec.get("testbed") or ("default" if spec["easy"] else "realistic_travel01")
+    if name == "default":
+        return driving.TestbedConfig()
+    if name == "harder":
+        return driving.TestbedConfig.profile("clean", wobble_tau_s=0.5, travel_s=0.1)
+    if name == "realistic_travel01":
+        return driving.TestbedConfig(wobble_tau_s=0.5, travel_s=0.1)
+    raise ValueError(f"testbed must be default, harder or realistic_travel01, got {name!r}")
 
 
 def main(argv=None):
@@ -365,6 +371,11 @@ def main(argv=None):
                         help="JSON of further BPHMMConfig fields, e.g. '{\"stickiness\": 50}'")
     parser.add_argument("--easy", action="store_true",
                         help="the default TestbedConfig() (the realistic profile since issue 11)")
+    parser.add_argument("--testbed", default=None,
+                        choices=("default", "harder", "realistic_travel01"),
+                        help="default: TestbedConfig() (same as --easy); harder: the clean "
+                             "profile with wobble_tau_s 0.5, travel_s 0.1 (issue 10's original "
+                             "harder settings); without either: realistic_travel01")
     parser.add_argument("--json", type=Path, default=None, help="append rows to this file")
     parser.add_argument("--jax-cache", default="/tmp/bphmm_blocks_jax_cache")
     parser.add_argument("--table", type=Path, nargs="*", default=None)
@@ -394,7 +405,8 @@ def main(argv=None):
                         "features": args.features, "sequences": args.sequences,
                         "frames": args.frames, "coef_prior": args.coef_prior,
                         "cov_from": args.cov_from, "extra": json.loads(args.extra),
-                        "easy": args.easy, "jax_cache": args.jax_cache}
+                        "easy": args.easy or args.testbed == "default",
+                        "testbed": args.testbed, "jax_cache": args.jax_cache}
                 # A fresh process per fit: XLA keeps every executable it loaded mapped.
                 with ProcessPoolExecutor(max_workers=1, mp_context=spawn) as pool:
                     r = pool.submit(one_run, spec).result()

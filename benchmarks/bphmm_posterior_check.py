@@ -37,14 +37,9 @@ from models.recordings import standardise
 
 def collapsed_log_posterior(fam, data, f, z, gamma=1.0, kappa=10.0, ibp_mass=2.0):
     """(transitions, features, emissions, total) of log p(F, z | y, hyperparameters)."""
-    num_feat = f.shape[1]
-    counts = sw.transition_counts(z, data.extent, num_feat, data.y.dtype)
-    trans = jnp.sum(sw.transition_log_marginal(counts, f, gamma, kappa))
-    feat = jnp.sum(sw.feature_log_marginal(jnp.sum(f, 0), f.shape[0], ibp_mass, num_feat))
-    prior = fam.prior(data, num_feat)
-    post = fam.posterior(prior, fam.stats(data.y, data.mask, z, num_feat))
-    emis = jnp.sum(fam.log_marginal(prior, post))
-    return tuple(round(float(v), 1) for v in (trans, feat, emis, trans + feat + emis))
+    prior = fam.prior(data, f.shape[1])
+    parts = sw.collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass)
+    return tuple(round(float(v), 1) for v in (*parts, sum(parts)))
 
 
 def main(argv=None):

@@ -6,10 +6,12 @@ One chain on one of two data sets:
 * ``--data exercise``: ``BPHMMConfig(num_features=30, emission="ar")`` on
   ``benchmarks.exercise_data.generate(seed)`` (key ``PRNGKey(1000 + seed)``, as
   ``bench_exercise`` fits);
-* ``--data testbed``: the pipeline's fit of the driver testbed (default profile, 4 x 14000
-  frames, demonstrations and fit key split from ``PRNGKey(seed)`` as
-  ``experiments.pipeline`` does, standardised, 12-frame block averages, Gaussian emissions
-  with sequence offsets c = 0.2, L = 30),
+* ``--data testbed``: the pipeline's fit of the driver testbed (default profile; ``--data
+  harder``: issue 10's harder settings, the clean profile with ``wobble_tau_s=0.5,
+  travel_s=0.1``, as ``benchmarks/bphmm_blocks.py --testbed harder``), 4 x 14000 frames,
+  demonstrations and fit key split from ``PRNGKey(seed)`` as ``experiments.pipeline`` does,
+  standardised, 12-frame block averages, Gaussian emissions with sequence offsets c = 0.2,
+  L = 30,
 
 then, at its last draw:
 
@@ -25,8 +27,12 @@ then, at its last draw:
    current split, with each of its two provisional assignments (anchors' neighbourhoods,
    anchored 2-means launch), and the merge's whole log Metropolis-Hastings ratio.
 
-Usage: PYTHONPATH=. python benchmarks/split_merge_diagnosis.py [--data exercise|testbed]
-       [--seed 0] [--warmup 300] [--samples 200] [--pairs 3] [--anchors 5]
+``--chain C --of N`` runs chain C of an N-chain fit alone (numpyro gives chain c the key
+``split(key, N)[c]``), e.g. to look at the one chain of a ``bphmm_blocks`` run that stuck.
+
+Usage: PYTHONPATH=. python benchmarks/split_merge_diagnosis.py
+       [--data exercise|testbed|harder] [--seed 0] [--warmup 300] [--samples 200]
+       [--pairs 3] [--anchors 5] [--chain C --of N]
 """
 
 from __future__ import annotations
@@ -53,32 +59,41 @@ def exercise(seed):
             BPHMMConfig(num_features=30, emission="ar"), jax.random.PRNGKey(1000 + seed))
 
 
-def testbed(seed, block=12):
+def testbed(seed, block=12, harder=False):
     """The pipeline's block-averaged fit data (experiments.pipeline.fit_states)."""
     from models import driving
     from models.recordings import block_average, standardise
 
     k_demo, k_fit = jax.random.split(jax.random.PRNGKey(seed), 7)[:2]
-    demos = driving.demonstrations(k_demo, driving.TestbedConfig(), 4, 14000)
+    cfg = (driving.TestbedConfig.profile("clean", wobble_tau_s=0.5, travel_s=0.1) if harder
+           else driving.TestbedConfig())
+    demos = driving.demonstrations(k_demo, cfg, 4, 14000)
     y, _ = standardise(demos.y, demos.mask)
     yb, mb = block_average(np.where(demos.mask[..., None], y, 0.0), demos.mask, block)
     yb = np.where(mb[..., None], yb, 0.0).astype(y.dtype)
     truth = np.asarray(demos.behaviour)[:, ::block][:, :yb.shape[1]]
     return (yb, mb, np.where(mb, truth, 0),
-            BPHMMConfig(num_features=30, emission="gaussian", sequence_effects=0.2), k_fit)
+            # As benchmarks/bphmm_blocks.py builds it (the VAR-only fields do not act here).
+            BPHMMConfig(num_features=30, emission="gaussian", ar_bias=False,
+                        prior_coef_from="data", sequence_effects=0.2), k_fit)
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", choices=("exercise", "testbed"), default="exercise")
+    parser.add_argument("--data", choices=("exercise", "testbed", "harder"), default="exercise")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--samples", type=int, default=200)
     parser.add_argument("--pairs", type=int, default=3)
     parser.add_argument("--anchors", type=int, default=5)
+    parser.add_argument("--chain", type=int, default=0)
+    parser.add_argument("--of", type=int, default=1, help="chains of the fit that --chain is of")
     args = parser.parse_args(argv)
 
-    y, mask, truth, config, key = (exercise if args.data == "exercise" else testbed)(args.seed)
+    y, mask, truth, config, key = (exercise(args.seed) if args.data == "exercise" else
+                                   testbed(args.seed, harder=args.data == "harder"))
+    if args.of > 1:
+        key = jax.random.split(key, args.of)[args.chain]
     fit = fit_bphmm(key, y, mask, config, args.warmup, args.samples, num_chains=1,
                     progress_bar=False)
     m = np.asarray(mask)

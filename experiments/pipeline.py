@@ -895,6 +895,9 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         "rhat": {k: diag["rhat"][k] for k in DIAGNOSTIC_STATS},
         "ess_bulk": {k: diag["ess_bulk"][k] for k in DIAGNOSTIC_STATS},
         "acceptance": diag["acceptance"],
+        # The point segmentation's chain, and why: each chain's mean collapsed log posterior.
+        "point_from": fit.point_from, "point_chain": fit.point_chain,
+        "chain_log_posterior_mean": fit.chain_log_posterior().mean(1).round(1).tolist(),
     }, fig)
     save_outputs(out_dir, "pipeline", report, plot_report(report))
     print_table(report)

@@ -435,7 +435,8 @@ def save_result(result, path) -> None:
         data_vars[f"stat_{name}"] = (dims, arr)
     fit = xr.Dataset(data_vars, attrs={"format_version": FORMAT_VERSION,
                                        "config": _config_to_json(result.config),
-                                       "max_candidates": int(result.max_candidates)})
+                                       "max_candidates": int(result.max_candidates),
+                                       "point_from": result.point_from})
     idata.add_groups({_GROUP: fit})
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
@@ -477,4 +478,5 @@ def load_result(path):
              if name.startswith("stat_")}
     return BPHMMResult(None, samples, stats, config, fit["mask"].values.astype(bool),
                        max_candidates=int(fit.attrs["max_candidates"]),
-                       data=fit["data"].values if "data" in fit else None)
+                       data=fit["data"].values if "data" in fit else None,
+                       point_from=str(fit.attrs.get("point_from", "best_chain")))

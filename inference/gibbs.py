@@ -339,7 +339,10 @@ class BPHMMResult:
         [C, S, N] (forward-algorithm log p(y_i | f_i, eta_i, theta)) and the move counts of
         each sweep (:class:`inference.sweep.SweepInfo` fields).
       config, mask: the inputs; data: the training y [N, T, D] (masked frames zeroed), used
-        by :meth:`pointwise_log_likelihood`.
+        by :meth:`pointwise_log_likelihood` and :meth:`chain_log_posterior`.
+      point_from: the draws :attr:`segmentation` is chosen among: "best_chain" (default; the
+        draws of the chain with the highest mean :meth:`chain_log_posterior`) or "all" (every
+        chain's draws; also used without ``data``).
 
     Using the fit (:mod:`inference.fitted`): :meth:`decode` and :meth:`log_predictive` for new
     recordings, :meth:`pointwise_log_likelihood` (in :attr:`idata`, for ``az.loo`` /
@@ -353,7 +356,12 @@ class BPHMMResult:
     mask: np.ndarray
     max_candidates: int = 50
     data: np.ndarray | None = None
+    point_from: str = "best_chain"
     _cache: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        if self.point_from not in POINT_FROM:
+            raise ValueError(f"point_from must be one of {POINT_FROM}, got {self.point_from!r}")
 
     @cached_property
     def idata(self):
@@ -454,13 +462,32 @@ class BPHMMResult:
         """Read a fit written by :meth:`save` (a clear error for another format version)."""
         return fitted.load_result(path)
 
-    @cached_property
+    @property
     def hamming_to_point(self) -> np.ndarray:
         """[C, S] normalised Hamming distance of every draw's states to :attr:`segmentation`."""
-        z = self.samples["states"]
-        point = self.segmentation
-        return np.array([[normalised_hamming(point, z[c, d], self.mask)
-                          for d in range(z.shape[1])] for c in range(z.shape[0])])
+        key = ("hamming_to_point", self.point_from)
+        if key not in self._cache:
+            z = self.samples["states"]
+            point = self.segmentation
+            self._cache[key] = np.array([[normalised_hamming(point, z[c, d], self.mask)
+                                          for d in range(z.shape[1])]
+                                         for c in range(z.shape[0])])
+        return self._cache[key]
+
+    def chain_log_posterior(self, num_draws: int = 10) -> np.ndarray:
+        """[C, J] collapsed ``log p(F, z | y, hyperparameters)`` (up to one constant) at J =
+        min(num_draws, draws) evenly spaced draws of each chain, the last included, each at
+        its own hyperparameters (:func:`inference.sweep.collapsed_log_posterior`: every
+        continuous variable integrated out, so chains compare). A chain that stays in a worse
+        mode scores lower than the others. Needs the training data (``data``)."""
+        num_draws = check_int("num_draws", num_draws, 1)
+        if self.data is None:
+            raise ValueError("chain_log_posterior needs the training data (BPHMMResult.data "
+                             "is None)")
+        key = ("chain_log_posterior", num_draws)
+        if key not in self._cache:
+            self._cache[key] = _chain_log_posterior(self, num_draws)
+        return self._cache[key]
 
     @cached_property
     def diagnostics(self) -> dict:
@@ -494,27 +521,42 @@ class BPHMMResult:
 
     def _point(self):
         """Index (flat over chains x draws) of the point estimate; see :attr:`segmentation`."""
-        if "point" not in self._cache:
+        key = ("point", self.point_from)
+        if key not in self._cache:
+            num_chains, num_draws = self.samples["states"].shape[:2]
             z = self.samples["states"].reshape((-1,) + self.samples["states"].shape[2:])
-            cand = np.unique(np.linspace(0, len(z) - 1, min(self.max_candidates, len(z)))
-                             .round().astype(int))
+            first, count = 0, len(z)
+            if self.point_from == "best_chain" and num_chains > 1 and self.data is not None:
+                best = int(np.argmax(self.chain_log_posterior().mean(1)))
+                first, count = best * num_draws, num_draws
+            cand = first + np.unique(np.linspace(0, count - 1, min(self.max_candidates, count))
+                                     .round().astype(int))
             dist = np.zeros((len(cand), len(cand)))
             for a in range(len(cand)):
                 for b in range(a + 1, len(cand)):
                     dist[a, b] = dist[b, a] = normalised_hamming(z[cand[a]], z[cand[b]],
                                                                  self.mask)
-            self._cache["point"] = int(cand[np.argmin(dist.mean(1))])
-        return self._cache["point"]
+            self._cache[key] = int(cand[np.argmin(dist.mean(1))])
+        return self._cache[key]
 
     @property
     def segmentation(self) -> np.ndarray:
         """Point estimate z [N, T] int32, states relabelled 0..K-1 by first appearance.
 
         It is the draw that minimises the mean Hungarian-matched Hamming distance to the
-        other draws, among at most ``max_candidates`` evenly spaced draws (all chains).
+        other draws, among at most ``max_candidates`` evenly spaced draws of the chain with
+        the highest mean :meth:`chain_log_posterior` (``point_from="best_chain"``, the
+        default), or of all chains (``point_from="all"``, or without the training data).
+        Over chains that have mixed the two agree; when one chain stays in a worse mode (its
+        R-hat shows it), a medoid over all chains can be a draw of that mode.
         """
         z = self.samples["states"].reshape((-1,) + self.samples["states"].shape[2:])
         return relabel_first_appearance(z[self._point()], self.mask)[0]
+
+    @property
+    def point_chain(self) -> int:
+        """The chain whose draw is :attr:`segmentation`."""
+        return self._point() // self.samples["states"].shape[1]
 
     @property
     def num_states(self) -> int:
@@ -540,6 +582,42 @@ class BPHMMResult:
 
 
 CHAIN_METHODS = ("sequential", "parallel", "vectorized", "sharded")
+POINT_FROM = ("best_chain", "all")
+
+
+def _chain_log_posterior(result: BPHMMResult, num_draws: int) -> np.ndarray:
+    """:meth:`BPHMMResult.chain_log_posterior`: [C, J] at J evenly spaced draws per chain."""
+    config = result.config
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(result.data), jnp.asarray(result.mask))
+    samples = result.samples
+    num_chains, total = samples["states"].shape[:2]
+    draws = np.unique(np.linspace(0, total - 1, min(num_draws, total)).round().astype(int))
+    prior = fam.prior(data, config.num_features)
+
+    def hyper(name, c, d):  # the draw's value where the chain resamples it
+        if getattr(config, f"resample_{name}") and name in samples:
+            return np.asarray(samples[name])[c, d]
+        return getattr(config, name)
+
+    @jax.jit
+    def score(f, z, gamma, kappa, mass, conc):
+        fam_c = fam if config.sequence_effects is None else fam.with_concentration(conc)
+        return sum(sw.collapsed_log_posterior(f, z, data, fam_c, prior, gamma, kappa, mass))
+
+    dtype = data.y.dtype
+    out = np.zeros((num_chains, len(draws)))
+    for c in range(num_chains):
+        for j, d in enumerate(draws):
+            conc = (hyper("sequence_effects", c, d) if config.sequence_effects is not None
+                    else 0.0)
+            out[c, j] = float(score(
+                jnp.asarray(samples["features"][c, d]).astype(bool),
+                jnp.asarray(samples["states"][c, d]).astype(jnp.int32),
+                *(jnp.asarray(v, dtype) for v in (
+                    hyper("transition_concentration", c, d), hyper("stickiness", c, d),
+                    hyper("ibp_mass", c, d), conc))))
+    return out
 
 
 def _sharded_chains(devices):
@@ -593,7 +671,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
               progress_bar: bool = True, thinning: int = 1, checkpoint=None,
               checkpoint_every: int | None = None, stop_after: int | None = None,
               init_params: dict | None = None, devices=None,
-              shard_sequences: bool = False) -> BPHMMResult | None:
+              shard_sequences: bool = False,
+              point_from: str = "best_chain") -> BPHMMResult | None:
     """Fit the BP-(AR-)HMM by Gibbs sampling under ``numpyro.infer.MCMC``.
 
     Args:
@@ -629,8 +708,12 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         (`NamedSharding`, N a multiple of the number of devices); XLA partitions the sweep,
         whose per-sequence work (message passing, feature flips) is independent, and
         reduces the emission statistics across devices. Same chains as unsharded data.
+      point_from: which draws :attr:`BPHMMResult.segmentation` is chosen among:
+        "best_chain" (default) or "all" (:class:`BPHMMResult`).
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
+    if point_from not in POINT_FROM:
+        raise ValueError(f"point_from must be one of {POINT_FROM}, got {point_from!r}")
     y, mask = sw.validate_data(y, mask, config)
     num_warmup = check_int("num_warmup", num_warmup, 0)
     num_samples = check_int("num_samples", num_samples, 1)
@@ -662,7 +745,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         mcmc = make_mcmc(num_warmup, num_samples, thinning)
         mcmc.run(key, y, mask, init_params=init_params)
         samples, stats = _collect(mcmc)
-        return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y))
+        return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
+                           data=np.asarray(y), point_from=point_from)
 
     total = num_warmup + num_samples
     every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
@@ -703,4 +787,5 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     if done < total:
         return None
     samples, stats = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *kept)
-    return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y))
+    return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y),
+                       point_from=point_from)

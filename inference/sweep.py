@@ -66,6 +66,7 @@ __all__ = [
     "SweepData",
     "SweepInfo",
     "birth_death",
+    "collapsed_log_posterior",
     "feature_log_marginal",
     "make_data",
     "sample_states",
@@ -299,6 +300,28 @@ def feature_log_marginal(num_using, num_seq, ibp_mass, num_feat):
     a = ibp_mass / num_feat
     m = num_using.astype(jnp.result_type(ibp_mass))
     return betaln(a + m, 1.0 + num_seq - m) - betaln(a, 1.0)
+
+
+def collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass):
+    """``log p(F, z | y, hyperparameters)`` up to a constant, every continuous variable
+    integrated out: feature weights (:func:`feature_log_marginal`), transition weights
+    (:func:`transition_log_marginal`, transitions inside each sequence's extent: the trailing
+    padding's states sum out), emission parameters (conjugate marginal likelihood) and, with
+    sequence offsets, the offsets at ``fam``'s concentration. Label-invariant, so draws of
+    different chains compare: a chain stuck in a worse mode scores lower.
+
+    f [N, L] bool, z [N, T] int32; ``prior`` the emission prior of L states
+    (:meth:`EmissionFamily.prior`). Returns (transitions, features, emissions) as scalars.
+    """
+    num_feat = f.shape[1]
+    counts = transition_counts(z, data.extent, num_feat, data.y.dtype)
+    trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
+    feat = jnp.sum(feature_log_marginal(jnp.sum(f, 0), f.shape[0], ibp_mass, num_feat))
+    stats, log_norm = fam.state_stats(data.y, data.mask, z, num_feat)
+    emis = jnp.sum(fam.log_marginal(prior, fam.posterior(prior, stats)))
+    if log_norm is not None:
+        emis = emis + jnp.sum(log_norm)
+    return trans, feat, emis
 
 
 # ---------------------------------------------------------------------------------------------

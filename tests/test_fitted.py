@@ -197,6 +197,7 @@ def test_save_load_in_another_process_decodes_the_same(fit, tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "marg.npy"), want.marginals, atol=1e-6)
     loaded = BPHMMResult.load(path)
     assert loaded.config == res.config
+    assert loaded.point_from == res.point_from
     np.testing.assert_array_equal(loaded.segmentation, res.segmentation)
     for name, value in res.samples.items():
         np.testing.assert_array_equal(loaded.samples[name], value, err_msg=name)

@@ -183,3 +183,37 @@ def test_bad_run_sizes():
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 1, devices=jax.devices())
     with pytest.raises(TypeError, match="num_samples must be an integer"):
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 2.0)
+
+
+def test_point_estimate_comes_from_the_best_chain():
+    """Three chains on two well-separated behaviours: chain 0's draws are the truth, chains 1
+    and 2 are stuck with both behaviours in one state. Over all chains the medoid is a stuck
+    draw; the collapsed posterior ranks chain 0 first, and its draws give the point."""
+    from inference.gibbs import BPHMMResult
+
+    rng = np.random.default_rng(0)
+    truth = np.repeat(np.arange(4) % 2, 50)[None].repeat(2, 0).astype(np.int32)  # [2, 200]
+    y = np.where(truth[..., None] == 1, 2.0, -2.0) + 0.5 * rng.standard_normal((2, 200, 3))
+    mask = np.ones((2, 200), bool)
+    config = BPHMMConfig(num_features=4)
+    draws = 6
+    good_f = np.array([[1, 1, 0, 0]] * 2, bool)
+    bad_f = np.array([[1, 0, 0, 0]] * 2, bool)
+    states = np.stack([np.broadcast_to(z, (draws, 2, 200)) for z in
+                       (truth, np.zeros_like(truth), np.zeros_like(truth))]).astype(np.int8)
+    features = np.stack([np.broadcast_to(f, (draws, 2, 4)) for f in (good_f, bad_f, bad_f)])
+    samples = {"states": states, "features": features}
+    lp = BPHMMResult(None, samples, {}, config, mask, data=y).chain_log_posterior(4)
+    assert lp.shape == (3, 4)
+    assert lp[0].min() > lp[1:].max() + 100.0, lp  # two states beat one by far
+    best = BPHMMResult(None, samples, {}, config, mask, data=y)
+    assert normalised_hamming(truth, best.segmentation, mask) == 0.0
+    every = BPHMMResult(None, samples, {}, config, mask, data=y, point_from="all")
+    assert normalised_hamming(truth, every.segmentation, mask) == 0.5
+    # Without the training data the point falls back to all chains.
+    assert normalised_hamming(truth, BPHMMResult(None, samples, {}, config, mask).segmentation,
+                              mask) == 0.5
+    with pytest.raises(ValueError, match="point_from must be one of"):
+        BPHMMResult(None, samples, {}, config, mask, data=y, point_from="map")
+    with pytest.raises(ValueError, match="point_from must be one of"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, config, 1, 1, point_from="best")

@@ -259,6 +259,24 @@ def collapsed_log_target(f, z, y, mask, config, hyper):
     return lp
 
 
+@pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
+def test_collapsed_log_posterior_matches_brute_force(x64, emission):
+    # sweep.collapsed_log_posterior (which ranks chains for BPHMMResult.segmentation) differs
+    # from the brute-force log p(F, z | y) by one constant over every (F, z) of the problem.
+    y, mask, config, hyper = sm_problem(emission)
+    fs, zs = enumerate_states(*y.shape, config.num_features)
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
+    prior = fam.prior(data, config.num_features)
+    h = [jnp.asarray(hyper[k], jnp.float64) for k in ("gamma", "kappa", "ibp_mass")]
+    ours = np.asarray(jax.jit(jax.vmap(
+        lambda f, z: sum(sw.collapsed_log_posterior(f, z, data, fam, prior, *h))))(
+        jnp.asarray(fs), jnp.asarray(zs)))
+    ref = np.array([collapsed_log_target(f, z, y, mask, config, hyper) for f, z in zip(fs, zs)])
+    assert np.ptp(ref) > 10.0  # the states differ, so a constant offset is a real check
+    np.testing.assert_allclose(ours - ref, (ours - ref)[0], atol=1e-8)
+
+
 def state_codes(f, z, num_feat):
     """One integer per (F, z) state: F's bits, then z in base L."""
     f = np.asarray(f).reshape(len(f), -1).astype(np.int64)
