@@ -2,8 +2,11 @@
 
 The published BP-AR-HMM motion-capture experiments (Fox et al. 2009, 2014; Hughes et al. 2012)
 average 120 Hz markers over blocks of 12 frames (10 Hz) before fitting. This script measures
-what that does on the testbed at its harder settings, ``TestbedConfig(wobble_tau_s=0.5,
-travel_s=0.1)`` (``--easy``: today's defaults), 4 x 14000 frames, exactly as
+what that does on the testbed (``--testbed``: ``harder``, issue 10's harder settings, the clean
+profile with ``wobble_tau_s=0.5, travel_s=0.1``; ``default`` or ``--easy``, the realistic
+default profile; without either ``TestbedConfig(wobble_tau_s=0.5, travel_s=0.1)``, which was
+the harder settings until the realistic profile became the default and is now the realistic
+profile with short travel), 4 x 14000 frames, exactly as
 ``experiments.pipeline.fit_states`` fits: demonstrations and fit keys split from
 ``PRNGKey(seed)`` as the pipeline does, standardised, masked frames zeroed,
 ``models.recordings.block_average``, ``fit_bphmm`` (sequential chains, over-dispersed starts),
@@ -24,7 +27,8 @@ the behaviours it covers (to say which merge or split).
 Usage: python benchmarks/bphmm_blocks.py [--blocks 1,6,12] [--models ar1,ar2,gaussian]
        [--seeds 0] [--warmup 200] [--samples 100] [--chains 4] [--features 20]
        [--coef-prior data|zero] [--cov-from auto|data|first_differences|fixed]
-       [--frames 14000] [--easy] [--json PATH] [--table PATH ...]
+       [--frames 14000] [--easy | --testbed harder|default|realistic_travel01]
+       [--json PATH] [--table PATH ...]
 ``--table`` only prints the table of earlier JSON files (``--table benchmarks/bphmm_blocks.json``
 prints every row measured so far). Run from the repository root with
 ``PYTHONPATH=. python benchmarks/bphmm_blocks.py ...`` so the spawned fits import this checkout.

@@ -112,7 +112,8 @@ SCALE_SETTINGS = {
     # Gaussian emissions on 12-frame block averages (10 Hz, the preprocessing of the published
     # BP-AR-HMM motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al. 2012), measured
     # with benchmarks/bphmm_blocks.py (table in its docstring) on the harder testbed,
-    # TestbedConfig(wobble_tau_s=0.5, travel_s=0.1), 4 x 14000 frames, 4 chains, seeds 0, 1, 2:
+    # TestbedConfig.profile("clean", wobble_tau_s=0.5, travel_s=0.1) (`--testbed harder`; it was
+    # TestbedConfig(wobble_tau_s=0.5, travel_s=0.1) then), 4 x 14000 frames, 4 chains, seeds 0-2:
     # every chain recovers the six behaviours (frame Hamming 0.037 / 0.037 / 0.038; 0.023 on
     # the clean profile, seed 0), every draw has exactly six persistent states, and the
     # remaining errors are the travel block of each switch, which gets a transient state of

@@ -475,11 +475,12 @@ class BPHMMResult:
         return self._cache[key]
 
     def chain_log_posterior(self, num_draws: int = 10) -> np.ndarray:
-        """[C, J] collapsed ``log p(F, z | y, hyperparameters)`` (up to one constant) at J =
-        min(num_draws, draws) evenly spaced draws of each chain, the last included, each at
-        its own hyperparameters (:func:`inference.sweep.collapsed_log_posterior`: every
-        continuous variable integrated out, so chains compare). A chain that stays in a worse
-        mode scores lower than the others. Needs the training data (``data``)."""
+        """[C, J] ``log p(y, F, z, h)`` at J = min(num_draws, draws) evenly spaced draws of
+        each chain, the last included: :func:`inference.sweep.collapsed_log_posterior` (every
+        continuous variable integrated out) at the draw's hyperparameters h, plus the log
+        prior density of those the config resamples. One function of the draw for every
+        chain (the log posterior of (F, z, h) up to ``log p(y)``), so chains compare: a chain
+        that stays in a worse mode scores lower. Needs the training data (``data``)."""
         num_draws = check_int("num_draws", num_draws, 1)
         if self.data is None:
             raise ValueError("chain_log_posterior needs the training data (BPHMMResult.data "
@@ -600,10 +601,21 @@ def _chain_log_posterior(result: BPHMMResult, num_draws: int) -> np.ndarray:
             return np.asarray(samples[name])[c, d]
         return getattr(config, name)
 
+    def log_hyperprior(name, value):  # Gamma(shape, rate) of a resampled hyperparameter
+        if not getattr(config, f"resample_{name}"):
+            return 0.0
+        shape, rate = getattr(config, f"{name}_prior")
+        return jax.scipy.stats.gamma.logpdf(value, shape, scale=1.0 / rate)
+
     @jax.jit
     def score(f, z, gamma, kappa, mass, conc):
         fam_c = fam if config.sequence_effects is None else fam.with_concentration(conc)
-        return sum(sw.collapsed_log_posterior(f, z, data, fam_c, prior, gamma, kappa, mass))
+        lp = sum(sw.collapsed_log_posterior(f, z, data, fam_c, prior, gamma, kappa, mass))
+        lp = lp + sum(log_hyperprior(n, v) for n, v in (
+            ("transition_concentration", gamma), ("stickiness", kappa), ("ibp_mass", mass)))
+        if config.sequence_effects is not None:
+            lp = lp + log_hyperprior("sequence_effects", conc)
+        return lp
 
     dtype = data.y.dtype
     out = np.zeros((num_chains, len(draws)))

@@ -303,12 +303,14 @@ def feature_log_marginal(num_using, num_seq, ibp_mass, num_feat):
 
 
 def collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass):
-    """``log p(F, z | y, hyperparameters)`` up to a constant, every continuous variable
-    integrated out: feature weights (:func:`feature_log_marginal`), transition weights
-    (:func:`transition_log_marginal`, transitions inside each sequence's extent: the trailing
-    padding's states sum out), emission parameters (conjugate marginal likelihood) and, with
-    sequence offsets, the offsets at ``fam``'s concentration. Label-invariant, so draws of
-    different chains compare: a chain stuck in a worse mode scores lower.
+    """``log p(y, F, z | hyperparameters)``, every continuous variable integrated out (so
+    ``log p(F, z | y, hyperparameters)`` up to ``log p(y | hyperparameters)``): feature
+    weights (:func:`feature_log_marginal`), transition weights (:func:`transition_log_marginal`,
+    transitions inside each sequence's extent: the trailing padding's states sum out),
+    emission parameters (conjugate marginal likelihood) and, with sequence offsets, the offsets
+    at ``fam``'s concentration. Every term is a normalised density, and the whole is
+    label-invariant, so draws of different chains compare: a chain stuck in a worse mode
+    scores lower.
 
     f [N, L] bool, z [N, T] int32; ``prior`` the emission prior of L states
     (:meth:`EmissionFamily.prior`). Returns (transitions, features, emissions) as scalars.

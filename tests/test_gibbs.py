@@ -206,6 +206,28 @@ def test_point_estimate_comes_from_the_best_chain():
     lp = BPHMMResult(None, samples, {}, config, mask, data=y).chain_log_posterior(4)
     assert lp.shape == (3, 4)
     assert lp[0].min() > lp[1:].max() + 100.0, lp  # two states beat one by far
+    # A resampled hyperparameter enters at each draw's value, with its prior density.
+    kappa = np.full((3, draws), config.stickiness)
+    kappa[2] = 3.0 * config.stickiness
+    lp_k = BPHMMResult(None, {**samples, "stickiness": kappa}, {}, config, mask,
+                       data=y).chain_log_posterior(4)
+    np.testing.assert_allclose(lp_k[:2], lp[:2], rtol=1e-6)
+    from scipy import stats as st
+
+    from inference import sweep as sw
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y, jnp.float32), jnp.asarray(mask))
+    prior = fam.prior(data, 4)
+    shape, rate = config.stickiness_prior
+
+    def direct(k):
+        return (sum(float(v) for v in sw.collapsed_log_posterior(
+            jnp.asarray(bad_f), jnp.zeros((2, 200), jnp.int32), data, fam, prior,
+            config.transition_concentration, k, config.ibp_mass))
+            + st.gamma.logpdf(k, shape, scale=1 / rate))
+
+    np.testing.assert_allclose(lp_k[2] - lp[2], direct(3.0 * config.stickiness)
+                               - direct(config.stickiness), rtol=1e-4, atol=1e-3)
     best = BPHMMResult(None, samples, {}, config, mask, data=y)
     assert normalised_hamming(truth, best.segmentation, mask) == 0.0
     every = BPHMMResult(None, samples, {}, config, mask, data=y, point_from="all")

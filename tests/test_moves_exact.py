@@ -236,7 +236,8 @@ def enumerate_states(num_seq, num_frames, num_feat):
 
 
 def collapsed_log_target(f, z, y, mask, config, hyper):
-    """log p(F, z | y, hyperparameters) up to a constant, by brute force (D = 1)."""
+    """log p(y, F, z | hyperparameters) by brute force (D = 1): normalised, i.e.
+    log p(F, z | y, hyperparameters) up to log p(y | hyperparameters)."""
     num_seq, num_feat = f.shape
     gamma, kappa, mass = hyper["gamma"], hyper["kappa"], hyper["ibp_mass"]
     lp = sum(beta_bernoulli_log(m, num_seq, mass / num_feat) for m in f.sum(0))
@@ -261,8 +262,9 @@ def collapsed_log_target(f, z, y, mask, config, hyper):
 
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_collapsed_log_posterior_matches_brute_force(x64, emission):
-    # sweep.collapsed_log_posterior (which ranks chains for BPHMMResult.segmentation) differs
-    # from the brute-force log p(F, z | y) by one constant over every (F, z) of the problem.
+    # sweep.collapsed_log_posterior (which ranks chains for BPHMMResult.segmentation) is the
+    # brute-force log p(y, F, z | hyperparameters) at every (F, z) of the problem: normalised,
+    # so draws at different hyperparameters compare.
     y, mask, config, hyper = sm_problem(emission)
     fs, zs = enumerate_states(*y.shape, config.num_features)
     fam = sw.EmissionFamily(config)
@@ -273,8 +275,8 @@ def test_collapsed_log_posterior_matches_brute_force(x64, emission):
         lambda f, z: sum(sw.collapsed_log_posterior(f, z, data, fam, prior, *h))))(
         jnp.asarray(fs), jnp.asarray(zs)))
     ref = np.array([collapsed_log_target(f, z, y, mask, config, hyper) for f, z in zip(fs, zs)])
-    assert np.ptp(ref) > 10.0  # the states differ, so a constant offset is a real check
-    np.testing.assert_allclose(ours - ref, (ours - ref)[0], atol=1e-8)
+    assert np.ptp(ref) > 10.0  # the states differ
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
 
 
 def state_codes(f, z, num_feat):
