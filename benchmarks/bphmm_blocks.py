@@ -132,6 +132,12 @@ and console frames between three other states, which no single split or merge do
 1 every chain has one main state per behaviour (81-92% of its frames) and the chains differ
 only in their transient travel states (8 or 9 states; collapsed log posteriors 20113-20140).
 
+Those point segmentations were medoids over all four chains, so at seed 0 a draw of a chain
+with phone and console merged. ``BPHMMResult.segmentation`` now takes the medoid of the chain
+with the highest mean ``chain_log_posterior`` (log p(y, F, z, h), ten draws per chain): at
+seed 0 (the same chains, from ``make reproduce``) that is chain 1 (means 20967, 21161, 21012,
+20964), Hamming 0.194 -> 0.107, 10 states of which 7 persistent (turn_right in two).
+
 Commands (each appends to its JSON)::
 
     B="PYTHONPATH=. python benchmarks/bphmm_blocks.py"
@@ -196,7 +202,7 @@ def persistent_per_draw(states, block, num_frames, mask, epoch_frames) -> np.nda
 
 
 def last_draw_collapsed(fit, config, y, mask) -> list:
-    """log p(F, z | y, hyperparameters) of each chain's last draw, every continuous variable
+    """log p(y, F, z | hyperparameters) of each chain's last draw, every continuous variable
     integrated out (:func:`inference.sweep.collapsed_log_posterior`), at that draw's
     hyperparameters and at the config's values: [C] pairs (own, fixed)."""
     import jax.numpy as jnp
@@ -384,6 +390,8 @@ def main(argv=None):
     parser.add_argument("--jax-cache", default="/tmp/bphmm_blocks_jax_cache")
     parser.add_argument("--table", type=Path, nargs="*", default=None)
     args = parser.parse_args(argv)
+    if args.easy and args.testbed not in (None, "default"):
+        parser.error(f"--easy is --testbed default, not --testbed {args.testbed}")
 
     if args.table is not None:
         print(HEADER)

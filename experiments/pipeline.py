@@ -11,8 +11,10 @@ Stages (`STAGES`, also drawn as the `framework` figure):
 1. demonstrations from the testbed (`models.driving.demonstrations`), standardised;
 2. BP-HMM states by Gibbs sampling under numpyro MCMC (`inference.gibbs.fit_bphmm`, four chains
    started over-dispersed), fitted to block averages of `block_frames` frames
-   (`models.recordings.block_average`; `--block-frames` overrides the scale's setting) and
-   expanded back to frames (`fit_states`): every later stage works on frames;
+   (`models.recordings.block_average`; `--block-frames` overrides the scale's setting); the
+   point segmentation (the medoid of the draws of the chain with the highest collapsed log
+   posterior, `BPHMMResult.segmentation`) is expanded back to frames (`fit_states`): every
+   later stage works on frames;
 3. labelling: every learned state gets a behaviour. The paper has a human supervisor do it;
    here the default matches learned states to the true behaviours (Hungarian on frame overlap)
    and writes the mapping to `figures/pipeline_labels.json`, which a user can edit and pass
