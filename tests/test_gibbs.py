@@ -189,6 +189,9 @@ def test_point_estimate_comes_from_the_best_chain():
     """Three chains on two well-separated behaviours: chain 0's draws are the truth, chains 1
     and 2 are stuck with both behaviours in one state. Over all chains the medoid is a stuck
     draw; the collapsed posterior ranks chain 0 first, and its draws give the point."""
+    from scipy import stats as st
+
+    from inference import sweep as sw
     from inference.gibbs import BPHMMResult
 
     rng = np.random.default_rng(0)
@@ -212,9 +215,6 @@ def test_point_estimate_comes_from_the_best_chain():
     lp_k = BPHMMResult(None, {**samples, "stickiness": kappa}, {}, config, mask,
                        data=y).chain_log_posterior(4)
     np.testing.assert_allclose(lp_k[:2], lp[:2], rtol=1e-6)
-    from scipy import stats as st
-
-    from inference import sweep as sw
     fam = sw.EmissionFamily(config)
     data = sw.make_data(fam, jnp.asarray(y, jnp.float32), jnp.asarray(mask))
     prior = fam.prior(data, 4)
