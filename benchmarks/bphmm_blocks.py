@@ -138,6 +138,24 @@ with the highest mean ``chain_log_posterior`` (log p(y, F, z, h), ten draws per 
 seed 0 (the same chains, from ``make reproduce``) that is chain 1 (means 20967, 21161, 21012,
 20964), Hamming 0.194 -> 0.107, 10 states of which 7 persistent (turn_right in two).
 
+Issue 10's criterion is stated at the harder settings (``--testbed harder``), which the rows at
+the top were measured on with the sampler of the time. With today's sampler and the pipeline's
+fit (c = 0.2, L = 30, 300 + 300 sweeps x 4 chains; rows in the JSON), point from the best
+chain (all-chains medoid in brackets)::
+
+    seed states  1%  60f  Hamming         Rhat_K Rhat_ll Rhat_P  last-draw Hamming per chain
+      0     9     8   6   0.039 (0.035)   2.15   1.68    >99    0.035 0.062 0.037 0.039
+      1     9     8   6   0.037 (0.037)   1.00   1.03    1.00   0.037 0.037 0.040 0.037
+      2     9     8   6   0.038 (0.053)   2.79   1.38    1.00   0.038 0.053 0.041 0.053
+
+Every point segmentation has the six behaviours as six persistent states, Hamming <= 0.05 at
+every seed; R-hat <= 1.1 only at seed 1. At seed 0 one chain splits phone by sequence (states
+used by sequences {1, 3} and {0, 2}; merging them alone costs 338 nats of collapsed log
+posterior, ``split_merge_diagnosis.py --data harder --chain 1 --of 4``) and sits ~450 below the
+best chain; at seed 2 two chains keep a 2-3-block state at the end of the travel into mirror
+and into phone (~180-260 below). In both the better mode also moves the travel frames to another
+state, which no single split or merge does.
+
 Commands (each appends to its JSON)::
 
     B="PYTHONPATH=. python benchmarks/bphmm_blocks.py"
@@ -156,6 +174,8 @@ Commands (each appends to its JSON)::
     $D; $D --extra '{"sequence_effects": 0.05}'; $D --extra '{"sequence_effects": 0.5}'
     $D --seeds 0,1,2 --extra '{"sequence_effects": 0.2}'
     $D --extra '{"sequence_effects": 0.2, "resample_sequence_effects": true}'
+    H="$B --blocks 12 --models gaussian --testbed harder --warmup 300 --samples 300"
+    $H --features 30 --seeds 0,1,2 --extra '{"sequence_effects": 0.2}'
 """
 
 from __future__ import annotations

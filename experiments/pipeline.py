@@ -124,12 +124,13 @@ SCALE_SETTINGS = {
     # seed 2 but > 3 / 1.28 at seeds 0 and 1, where some chains keep two of the five travel
     # states merged (10 states against 11) for all of their 1000 sweeps, though both have the
     # same collapsed log posterior (within 0.1 nats at seed 1): that needs split-merge moves
-    # that switch between them, not longer runs. The other settings, same data (100 + 50
-    # sweeps on frames): VAR(1) / VAR(2) merge behaviours that differ only in position at
-    # every block size (Hamming 0.22-0.35 at blocks of 1, 6 and 12 frames; turn_left or
-    # console into straight, phone with mirror), the Gaussian splits behaviours into wobble
-    # phases on frames (Hamming 0.54, the truncation's 20 states used) and on 6-frame blocks
-    # (0.069).
+    # that switch between them, not longer runs (today's sampler, this fit with c = 0.2: Hamming
+    # 0.039 / 0.037 / 0.038 with six persistent states, R-hat <= 1.1 at seed 1 only; the chains that
+    # stay apart are in worse modes, bphmm_blocks.py). The other settings, same data (100 + 50
+    # sweeps on frames): VAR(1) / VAR(2) merge behaviours that differ only in position at every
+    # block size (Hamming 0.22-0.35 at blocks of 1, 6 and 12 frames; turn_left or console into
+    # straight, phone with mirror), the Gaussian splits behaviours into wobble phases on frames
+    # (Hamming 0.54, the truncation's 20 states used) and on 6-frame blocks (0.069).
     # Blocks of 12 also make a sweep ~12x cheaper: 1000 sweeps x 4 chains took ~170 s here,
     # 150 sweeps x 4 chains of VAR(2) on frames 500 s.
     # At the realistic default profile (per-driver posture offsets) that model splits each
