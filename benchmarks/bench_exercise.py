@@ -20,9 +20,15 @@ split-merge moves reach Hamming 0.2-0.35 on the real recordings (Hughes et al. 2
 Measured (``--seeds 3``, defaults otherwise; 2-core CPU shared with other jobs, 3-6 min a
 run; R-hat is the largest over the seeds). Today's sampler, whose split-merge allocation
 weighs each sequence's options by the collapsed predictive of its frames (with offsets, at
-each recording's own offsets; ``inference.split_merge``), against the one before it::
+each recording's own offsets; ``inference.split_merge``), with the point segmentation from the
+chain with the higher collapsed log posterior (``BPHMMResult.point_from="best_chain"``), then
+the same chains with the medoid over both chains, then the sampler before::
 
     | version | states >= 1% (truth) | Hamming             | mean  | R-hat K / obs_ll |
+    | no_bias | 19/25/17 (12/12/12)  | 0.257/0.351/0.194   | 0.267 | 2.62 / 1.10      |
+    | bias    | 19/22/16 (12/12/12)  | 0.254/0.291/0.164   | 0.236 | 8.48 / 1.82      |
+    | offsets | 17/21/13 (12/12/12)  | 0.181/0.272/0.088   | 0.180 | 2.54 / 2.46      |
+    medoid over both chains:
     | no_bias | 19/25/17 (12/12/12)  | 0.257/0.351/0.193   | 0.267 | 2.62 / 1.10      |
     | bias    | 23/22/16 (12/12/12)  | 0.339/0.291/0.164   | 0.264 | 8.48 / 1.82      |
     | offsets | 14/20/13 (12/12/12)  | 0.112/0.252/0.087   | 0.150 | 2.54 / 2.46      |
@@ -30,6 +36,10 @@ each recording's own offsets; ``inference.split_merge``), against the one before
     | no_bias | 25/26/21 (12/12/12)  | 0.408/0.442/0.281   | 0.377 | 4.23 / 1.94      |
     | bias    | 22/23/20 (12/12/12)  | 0.330/0.332/0.291   | 0.318 | >100 / 1.83      |
     | offsets | 18/19/15 (12/12/12)  | 0.177/0.210/0.121   | 0.169 | 7.61 / 2.24      |
+
+With offsets the more probable chain is the farther from the truth at seeds 0 and 1 (c
+learned at ~0.01 lets the offsets absorb differences between exercises), so following the
+posterior costs 0.03 of mean Hamming there; without offsets it gains 0.03 (``bias``).
 
 Without offsets nearly every exercise that both people do gets a state per person (seed 0,
 counted per exercise and person); with them most do not, and what is left is split by bout
