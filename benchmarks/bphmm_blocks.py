@@ -154,7 +154,12 @@ used by sequences {1, 3} and {0, 2}; merging them alone costs 338 nats of collap
 posterior, ``split_merge_diagnosis.py --data harder --chain 1 --of 4``) and sits ~450 below the
 best chain; at seed 2 two chains keep a 2-3-block state at the end of the travel into mirror
 and into phone (~180-260 below). In both the better mode also moves the travel frames to another
-state, which no single split or merge does.
+state, which no single split or merge does. Longer runs do get out at seed 0: 1000 + 1000
+sweeps x 4 chains (538 s) give Hamming 0.037, six persistent states in every draw of every
+chain (R-hat 1.00; chain 1 no longer splits phone) and last-draw scores within 62 nats
+(22417-22479), but R-hat of num_active_states / obs_log_lik stays 2.14 / 1.54: two chains
+alternate between 8 and 9 states (a transient travel state comes and goes), two hold 9 for
+all 1000 kept sweeps.
 
 Commands (each appends to its JSON)::
 
@@ -176,6 +181,7 @@ Commands (each appends to its JSON)::
     $D --extra '{"sequence_effects": 0.2, "resample_sequence_effects": true}'
     H="$B --blocks 12 --models gaussian --testbed harder --warmup 300 --samples 300"
     $H --features 30 --seeds 0,1,2 --extra '{"sequence_effects": 0.2}'
+    $H --features 30 --warmup 1000 --samples 1000 --extra '{"sequence_effects": 0.2}'
 """
 
 from __future__ import annotations
