@@ -342,7 +342,8 @@ class BPHMMResult:
         by :meth:`pointwise_log_likelihood` and :meth:`chain_log_posterior`.
       point_from: the draws :attr:`segmentation` is chosen among: "best_chain" (default; the
         draws of the chain with the highest mean :meth:`chain_log_posterior`) or "all" (every
-        chain's draws; also used without ``data``).
+        chain's draws; also used without ``data``). Fixed at construction: the point and
+        everything read from it (:attr:`hamming_to_point`, :attr:`idata`) are cached.
 
     Using the fit (:mod:`inference.fitted`): :meth:`decode` and :meth:`log_predictive` for new
     recordings, :meth:`pointwise_log_likelihood` (in :attr:`idata`, for ``az.loo`` /
@@ -360,8 +361,7 @@ class BPHMMResult:
     _cache: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        if self.point_from not in POINT_FROM:
-            raise ValueError(f"point_from must be one of {POINT_FROM}, got {self.point_from!r}")
+        _check_point_from(self.point_from)
 
     @cached_property
     def idata(self):
@@ -462,17 +462,13 @@ class BPHMMResult:
         """Read a fit written by :meth:`save` (a clear error for another format version)."""
         return fitted.load_result(path)
 
-    @property
+    @cached_property
     def hamming_to_point(self) -> np.ndarray:
         """[C, S] normalised Hamming distance of every draw's states to :attr:`segmentation`."""
-        key = ("hamming_to_point", self.point_from)
-        if key not in self._cache:
-            z = self.samples["states"]
-            point = self.segmentation
-            self._cache[key] = np.array([[normalised_hamming(point, z[c, d], self.mask)
-                                          for d in range(z.shape[1])]
-                                         for c in range(z.shape[0])])
-        return self._cache[key]
+        z = self.samples["states"]
+        point = self.segmentation
+        return np.array([[normalised_hamming(point, z[c, d], self.mask)
+                          for d in range(z.shape[1])] for c in range(z.shape[0])])
 
     def chain_log_posterior(self, num_draws: int = 10) -> np.ndarray:
         """[C, J] ``log p(y, F, z, h)`` at J = min(num_draws, draws) evenly spaced draws of
@@ -522,8 +518,7 @@ class BPHMMResult:
 
     def _point(self):
         """Index (flat over chains x draws) of the point estimate; see :attr:`segmentation`."""
-        key = ("point", self.point_from)
-        if key not in self._cache:
+        if "point" not in self._cache:
             num_chains, num_draws = self.samples["states"].shape[:2]
             z = self.samples["states"].reshape((-1,) + self.samples["states"].shape[2:])
             first, count = 0, len(z)
@@ -537,8 +532,8 @@ class BPHMMResult:
                 for b in range(a + 1, len(cand)):
                     dist[a, b] = dist[b, a] = normalised_hamming(z[cand[a]], z[cand[b]],
                                                                  self.mask)
-            self._cache[key] = int(cand[np.argmin(dist.mean(1))])
-        return self._cache[key]
+            self._cache["point"] = int(cand[np.argmin(dist.mean(1))])
+        return self._cache["point"]
 
     @property
     def segmentation(self) -> np.ndarray:
@@ -584,6 +579,11 @@ class BPHMMResult:
 
 CHAIN_METHODS = ("sequential", "parallel", "vectorized", "sharded")
 POINT_FROM = ("best_chain", "all")
+
+
+def _check_point_from(point_from):
+    if point_from not in POINT_FROM:
+        raise ValueError(f"point_from must be one of {POINT_FROM}, got {point_from!r}")
 
 
 def _chain_log_posterior(result: BPHMMResult, num_draws: int) -> np.ndarray:
@@ -724,8 +724,7 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         "best_chain" (default) or "all" (:class:`BPHMMResult`).
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
-    if point_from not in POINT_FROM:
-        raise ValueError(f"point_from must be one of {POINT_FROM}, got {point_from!r}")
+    _check_point_from(point_from)  # before the run, not after it
     y, mask = sw.validate_data(y, mask, config)
     num_warmup = check_int("num_warmup", num_warmup, 0)
     num_samples = check_int("num_samples", num_samples, 1)
