@@ -99,34 +99,41 @@ def _path_log_prior(x, merged, rho):
 
 
 def _pair_chain(e, merged, rho):
-    """Two-state sticky chain on the merged frames of one sequence.
+    """Two-state sticky chain on the merged frames of one sequence, filtered in log-odds.
 
     e [T, 2]: log emission weights (0 where no likelihood, -inf where clamped); merged [T]
     bool. Runs of merged frames start from (1/2, 1/2); frames outside them are ignored.
-    Returns (log filtered [T, 2], log Z, path log joint function, run ends, log transitions).
+    Returns (filtered log-odds log p(b) - log p(a) [T], log Z, path log joint function, run
+    ends, log stay odds log(rho / (1 - rho))).
+
+    Two states need one number per frame: the scan carries the log-odds alone (one small
+    fused step per frame instead of 2 x 2 logsumexps), and the normalisers are computed from
+    the predictive log-odds afterwards, over all frames at once.
     """
-    dtype = e.dtype
     start = merged & jnp.concatenate([jnp.ones(1, bool), ~merged[:-1]])
     end = merged & jnp.concatenate([~merged[1:], jnp.ones(1, bool)])
-    log_p = jnp.log(jnp.stack([jnp.stack([rho, 1 - rho]), jnp.stack([1 - rho, rho])]))
-    log_init = jnp.full(2, jnp.log(jnp.asarray(0.5, dtype)))
+    diff = e[:, 1] - e[:, 0]  # +-inf at a clamped frame
+
+    def predict(r):
+        # log-odds after one step of the chain: sign(r) * h(|r|), written with exp(-|r|) so
+        # that r = +-inf (a clamped frame) gives +-log(rho / (1 - rho)), not inf - inf.
+        decay = jnp.exp(-jnp.abs(r))
+        return jnp.sign(r) * (jnp.log(rho + (1 - rho) * decay) - jnp.log(1 - rho + rho * decay))
 
     def fwd(prev, inp):
-        e_t, s_t, m_t = inp
-        pred = jnp.where(s_t, log_init, logsumexp(prev[:, None] + log_p, axis=0))
-        la = pred + e_t
-        c = logsumexp(la)
-        la = la - c
-        return jnp.where(m_t, la, prev), (la, jnp.where(m_t, c, 0.0))
+        d_t, s_t, m_t = inp
+        pred = jnp.where(s_t, 0.0, predict(prev))
+        return jnp.where(m_t, pred + d_t, prev), pred
 
-    _, (log_alpha, c) = lax.scan(fwd, log_init, (e, start, merged))
-    log_z = jnp.sum(c)
+    _, pred = lax.scan(fwd, jnp.zeros((), e.dtype), (diff, start, merged))
+    log_pred = jnp.stack([jax.nn.log_sigmoid(-pred), jax.nn.log_sigmoid(pred)], -1)
+    log_z = jnp.sum(jnp.where(merged, logsumexp(log_pred + e, axis=-1), 0.0))
 
     def path_log_joint(x):
         emit = jnp.take_along_axis(e, x.astype(jnp.int32)[:, None], axis=1)[:, 0]
         return _path_log_prior(x, merged, rho) + jnp.sum(jnp.where(merged, emit, 0.0))
 
-    return log_alpha, log_z, path_log_joint, end, log_p
+    return pred + diff, log_z, path_log_joint, end, jnp.log(rho) - jnp.log1p(-rho)
 
 
 def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt_given):
@@ -142,18 +149,28 @@ def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt
 
     def both(_):
         e = emission()
-        log_alpha, log_z, path_log_joint, end, log_p = _pair_chain(e, merged, rho)
-        u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
+        log_odds, log_z, path_log_joint, end, stay = _pair_chain(e, merged, rho)
 
-        def bwd(nxt, inp):
-            la, m_t, u_t, end_t = inp
-            logits = jnp.where(end_t, la, la + log_p[:, nxt])
-            x_t = m_t & (u_t < jnp.exp(logits[1] - logsumexp(logits)))
-            return x_t.astype(jnp.int32), x_t
+        def draw():
+            # x_t = 1 with probability sigmoid(filtered log-odds + the step to x_{t+1}'s log
+            # odds), i.e. when logit(u_t) is below it; logit(u) over all frames at once.
+            u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
+            logit_u = jnp.log(u) - jnp.log1p(-u)
 
-        _, sampled = lax.scan(bwd, jnp.zeros((), jnp.int32), (log_alpha, merged, u, end),
-                              reverse=True)
-        path = jnp.where(evaluate, x_given, sampled) & merged
+            def bwd(nxt, inp):
+                r_t, m_t, lu_t, end_t = inp
+                x_t = m_t & (lu_t < r_t + jnp.where(end_t, 0.0, jnp.where(nxt, stay, -stay)))
+                return x_t, x_t
+
+            return lax.scan(bwd, jnp.zeros((), bool), (log_odds, merged, logit_u, end),
+                            reverse=True)[1]
+
+        # Evaluating needs only log Z, not the backward pass (a second pass over the frames).
+        if isinstance(evaluate, bool):
+            path = x_given if evaluate else draw()
+        else:
+            path = lax.cond(evaluate, lambda: x_given, draw)
+        path = path & merged
         return path, path_log_joint(path) - log_z
 
     def single(_):

@@ -41,7 +41,10 @@ the model at all.
 Numerics: forward passes run in scaled probability space with a per-frame shift equal to the
 maximum log-likelihood over the features active in the configuration being scored, so the
 best active state of every frame has scaled likelihood 1 and nothing underflows to 0/0.
-``omega`` is kept in ``[tiny, 1 - eps]`` and ``eta`` >= tiny so logs stay finite.
+``omega`` is kept in ``[tiny, 1 - eps]`` and ``eta`` >= tiny so logs stay finite. The passes
+run over each sequence's active features alone, gathered into ``COMPACT_WIDTH`` slots, when
+every sequence fits (:func:`marginal`, :func:`sample_states`): the same numbers up to rounding
+at about half the cost.
 """
 
 from __future__ import annotations
@@ -227,8 +230,8 @@ def transition_probs(f, eta):
     return fw / jnp.where(f_sum > 0, f_sum, 1.0), w / jnp.where(w_sum > 0, w_sum, 1.0)
 
 
-def marginal(f, eta, ll_t):
-    """log p(y_i | f_i, eta_i, theta) [N] by the scaled forward algorithm; ll_t is [T,N,L]."""
+def _marginal_all(f, eta, ll_t):
+    """:func:`marginal` over all L features (inactive ones have zero likelihood)."""
     init, trans = transition_probs(f, eta)
     ll = jnp.where(f[None], ll_t, -jnp.inf)
     shift = jnp.max(ll, -1)
@@ -252,11 +255,51 @@ def marginal(f, eta, ll_t):
     return jnp.where(jnp.any(f, -1), log_z, -jnp.inf)
 
 
-def sample_states(key, f, eta, ll_t, usable):
-    """z [N, T] int32 by FFBS over the active features (inference.hmm)."""
-    init, trans = transition_probs(f, eta)
-    log_lik = jnp.where(f[:, None, :], jnp.swapaxes(ll_t, 0, 1), -jnp.inf)
-    return hmm.ffbs(key, jnp.log(init), jnp.log(trans), log_lik, usable)
+# The forward passes run over each sequence's active features alone, gathered into the first
+# COMPACT_WIDTH slots, whenever no sequence has more (else over all L). A pass costs about the
+# square of its state count at K = 20 and the overhead of the scan below K = 12: 7.3 ms over
+# L = 20 against 3.9 ms over 12 at N = 4, T = 14000 on a 2-core CPU (gather included), and a
+# sticky BP-HMM keeps a handful of states per sequence. Inactive features add only exact
+# zeros to the passes, so both paths compute the same numbers up to rounding.
+COMPACT_WIDTH = 12
+
+
+def _compact(f, eta, ll_t):
+    """(order [N, W], f, eta, ll_t) restricted to W = COMPACT_WIDTH slots per sequence: its
+    active features first, in index order, then inactive ones (which stay inactive)."""
+    order = jnp.argsort(~f, axis=-1, stable=True)[:, :COMPACT_WIDTH]
+    eta_c = jnp.take_along_axis(jnp.take_along_axis(eta, order[:, :, None], 1),
+                                order[:, None, :], 2)
+    return (order, jnp.take_along_axis(f, order, -1), eta_c,
+            jnp.take_along_axis(ll_t, order[None], 2))
+
+
+def _over_active(fn, f, eta, ll_t, compact):
+    """fn(order, f, eta, ll_t) on the compact features when every sequence's fit (order maps
+    slots to features), else on all L (order None)."""
+    if not compact or f.shape[-1] <= COMPACT_WIDTH:
+        return fn(None, f, eta, ll_t)
+    fits = jnp.max(jnp.sum(f, -1)) <= COMPACT_WIDTH
+    return lax.cond(fits, lambda: fn(*_compact(f, eta, ll_t)), lambda: fn(None, f, eta, ll_t))
+
+
+def marginal(f, eta, ll_t, *, compact=True):
+    """log p(y_i | f_i, eta_i, theta) [N] by the scaled forward algorithm; ll_t is [T,N,L].
+    ``compact=False`` always runs over all L features (the reference path of the tests)."""
+    return _over_active(lambda _, *args: _marginal_all(*args), f, eta, ll_t, compact)
+
+
+def sample_states(key, f, eta, ll_t, usable, *, compact=True):
+    """z [N, T] int32 by FFBS over the active features (inference.hmm); ``compact`` as in
+    :func:`marginal` (the same uniforms either way)."""
+
+    def draw(order, f, eta, ll_t):
+        init, trans = transition_probs(f, eta)
+        log_lik = jnp.where(f[:, None, :], jnp.swapaxes(ll_t, 0, 1), -jnp.inf)
+        z = hmm.ffbs(key, jnp.log(init), jnp.log(trans), log_lik, usable)
+        return z if order is None else jnp.take_along_axis(order, z, axis=-1).astype(z.dtype)
+
+    return _over_active(draw, f, eta, ll_t, compact)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -128,6 +128,35 @@ def test_same_seed_and_checkpoint_resume(tmp_path):
                   progress_bar=False, checkpoint=ckpt)
 
 
+@pytest.mark.slow  # two sweep compiles (about a minute); the default run checks each pass
+def test_compact_forward_passes_give_the_same_chain(monkeypatch):
+    """Whole sweeps (every move of TINY, L = 4) whose forward passes run over each sequence's
+    active features whenever at most 3 are active, against passes over all L: the same chain."""
+    from inference import sweep as sw
+
+    y, mask = tiny_data()
+    kernel = BPHMMGibbs(TINY)
+
+    def run(width, num_sweeps=12):
+        monkeypatch.setattr(sw, "COMPACT_WIDTH", width)
+        state = kernel.init(jax.random.PRNGKey(2), 0, None, (y, mask), {})
+        sweep = jax.jit(lambda s: kernel.sample(s, (y, mask), {}))  # traced at this width
+        active, out = [], []
+        for _ in range(num_sweeps):
+            state = sweep(state)
+            active.append(int(np.max(np.sum(state.sweep.features, -1))))
+            out.append(state.sweep)
+        return active, out
+
+    active, compact = run(3)
+    _, reference = run(1000)
+    assert min(active) <= 3 < max(active), active  # both paths ran
+    for a, b in zip(compact, reference):
+        np.testing.assert_array_equal(a.features, b.features)
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_allclose(a.log_marginal, b.log_marginal, rtol=1e-5)
+
+
 # Slow tier (test budget: the default run neared CI's 15 minutes); chain_method="vectorized"
 # is an option no experiment uses.
 @pytest.mark.slow

@@ -39,7 +39,12 @@ def tiny_problem(seed, num_seq=2, num_frames=5, num_feat=3):
     return eta, ll, omega
 
 
-def test_marginal_matches_enumeration(x64):
+@pytest.mark.parametrize("width", [None, 2])
+def test_marginal_matches_enumeration(x64, monkeypatch, width):
+    """width 2: the forward passes over each sequence's active features alone (the compact
+    path) when no sequence has more than 2, else over all 3 (both paths run below)."""
+    if width is not None:
+        monkeypatch.setattr(g, "COMPACT_WIDTH", width)
     eta, ll, _ = tiny_problem(0)
     configs = [np.array(c, bool) for c in itertools.product([0, 1], repeat=3)]
     for c1, c2 in zip(configs, configs[::-1]):
@@ -47,6 +52,29 @@ def test_marginal_matches_enumeration(x64):
         got = np.asarray(g.marginal(jnp.asarray(f), jnp.asarray(eta), jnp.asarray(ll)))
         want = [brute_marginal(f[i], eta[i], ll[:, i]) for i in range(2)]
         np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+
+
+def test_compact_state_draws_are_the_all_feature_draws(x64, monkeypatch):
+    """FFBS over each sequence's active features (mapped back to their labels) draws the same
+    paths from the same uniforms as FFBS over all L, whichever path runs."""
+    monkeypatch.setattr(g, "COMPACT_WIDTH", 2)
+    eta, ll, _ = tiny_problem(5, num_seq=3, num_frames=12, num_feat=4)
+    usable = np.ones((3, 12), bool)
+    usable[1, 4] = False
+    keys = jax.random.split(jax.random.PRNGKey(8), 200)
+    for f in ([[1, 0, 1, 0], [0, 1, 0, 0], [0, 0, 1, 1]],  # every sequence fits: compact
+              [[1, 1, 1, 0], [0, 1, 0, 0], [1, 0, 0, 1]]):  # sequence 0 does not: all L
+        f = jnp.asarray(f, bool)
+
+        def draws(compact, f=f):
+            return jax.vmap(lambda k: g.sample_states(
+                k, f, jnp.asarray(eta), jnp.asarray(ll), jnp.asarray(usable),
+                compact=compact))(keys)
+
+        z, z_ref = np.asarray(draws(True)), np.asarray(draws(False))
+        np.testing.assert_array_equal(z, z_ref)
+        assert np.all(np.take_along_axis(np.asarray(f)[None], z, axis=-1)), "inactive state"
+        assert len(np.unique(z[:, 0])) > 1  # the draws vary
 
 
 def exact_sweep_distribution(f0, eta, ll, omega, mh_below=0.0):
@@ -83,10 +111,13 @@ def chi_square_pvalue(counts, probs):
     return stats.chisquare(counts[keep], expected).pvalue
 
 
-@pytest.mark.parametrize("mh_below", [0.0, 0.5])
-def test_feature_sweep_matches_sequential_conditionals(x64, mh_below):
+@pytest.mark.parametrize("mh_below, width", [(0.0, None), (0.5, None), (0.0, 2)])
+def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_below, width):
     """mh_below = 0: Gibbs for every feature; 0.5: omega = (0.3, 0.7, 0.05), so features 0 and
-    2 take the MH kernel (feature 2's proposal changes nothing in most draws)."""
+    2 take the MH kernel (feature 2's proposal changes nothing in most draws). width 2: the
+    compact forward passes whenever they fit (sequence 0 starts with 2 features of 3)."""
+    if width is not None:
+        monkeypatch.setattr(g, "COMPACT_WIDTH", width)
     eta, ll, omega = tiny_problem(1)
     if mh_below:
         omega = np.array([0.3, 0.7, 0.05])

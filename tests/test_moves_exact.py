@@ -353,6 +353,41 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     return p_full, p_summary, z_flow, rates
 
 
+def test_pair_chain_draws_its_own_exact_law(x64):
+    """The split proposal's two-state chain (runs of merged frames, an unusable frame with
+    weight 0, a frame clamped to each half): log Z is the log-sum over every part of the path
+    log joint, and the backward draws follow exp(path log joint - log Z)."""
+    rng = np.random.default_rng(4)
+    merged = np.array([1, 1, 1, 0, 1, 1, 1, 1, 0, 1], bool)
+    e = rng.normal(0.0, 2.0, (merged.size, 2))
+    e[2] = 0.0  # no likelihood
+    e[5, 1] = -np.inf  # clamped to a
+    e[9, 0] = -np.inf  # clamped to b
+    rho = jnp.asarray(0.8)
+    _, log_z, path_log_joint, _, _ = sm._pair_chain(jnp.asarray(e), jnp.asarray(merged), rho)
+    cells = np.flatnonzero(merged)
+    parts = np.zeros((2 ** cells.size, merged.size), bool)
+    for i, bits in enumerate(itertools.product([0, 1], repeat=cells.size)):
+        parts[i, cells] = bits
+    log_joint = np.array([float(path_log_joint(jnp.asarray(x))) for x in parts])
+    np.testing.assert_allclose(float(log_z), special.logsumexp(log_joint), rtol=1e-12)
+
+    num_draws = 50_000
+    log_w = jnp.asarray([-np.inf, -np.inf, 0.0])  # always option "both"
+
+    def draw(key):
+        x, _, log_q = sm._allocate_sequence(key, lambda: jnp.asarray(e), jnp.asarray(merged),
+                                            rho, log_w, False, jnp.zeros(merged.size, bool), 0)
+        return x, log_q
+
+    xs, log_qs = jax.jit(jax.vmap(draw))(jax.random.split(jax.random.PRNGKey(0), num_draws))
+    codes = np.asarray(xs)[:, cells] @ (2 ** np.arange(cells.size)[::-1])
+    probs = np.exp(log_joint - special.logsumexp(log_joint))
+    # Each draw's log q is its exact probability, and the draws follow that law.
+    np.testing.assert_allclose(np.asarray(log_qs), np.log(probs[codes]), atol=1e-10)
+    assert pooled_chisquare(np.bincount(codes, minlength=probs.size), probs) > P_FLOOR
+
+
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     # With offsets the mutation c -> 2c of the reference fails at 200 000 draws with
