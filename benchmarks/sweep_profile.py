@@ -7,9 +7,11 @@ The speed benchmark's data and kernel (``benchmarks.bench_bphmm.six_state_data``
 Default: one compiled sweep per move set, 10 sweeps to warm up, then the median of 7. Each row
 adds moves to the one above, so the differences are roughly the moves' costs (FFBS and the
 conjugate draws run in every row; each row's chain is its own, so its state differs too).
-Measured (Gaussian, 2-core CPU, 2026-12-21, before the compact passes): features 118 ms,
-+ births 172 ms, + split-merge (2 tries) 298 ms, + hyper 280 ms, + swaps 277 ms (the last
-three within the machine's noise).
+Measured (Gaussian, 2-core CPU, 2026-12-21), before the compact passes: features 118 ms,
++ births 172 ms, + split-merge (2 tries) 298 ms, + hyper 280 ms, + swaps 277 ms; after them
+(and the split-merge's two-state chain in log-odds), a later and slower hour of the same
+machine: 77, 173, 245, 223 and 224 ms. Rows of different runs compare badly here (the
+machine's speed drifts); ``--compare-compact`` below is the same-run comparison.
 
 ``--compare-compact``: the full sweep (every move) compiled twice, with the forward passes and
 FFBS over each sequence's active features (``inference.sweep.COMPACT_WIDTH``, the default) and

@@ -256,11 +256,11 @@ def _marginal_all(f, eta, ll_t):
 
 
 # The forward passes run over each sequence's active features alone, gathered into the first
-# COMPACT_WIDTH slots, whenever no sequence has more (else over all L). A pass costs about the
-# square of its state count at K = 20 and the overhead of the scan below K = 12: 7.3 ms over
-# L = 20 against 3.9 ms over 12 at N = 4, T = 14000 on a 2-core CPU (gather included), and a
-# sticky BP-HMM keeps a handful of states per sequence. Inactive features add only exact
-# zeros to the passes, so both paths compute the same numbers up to rounding.
+# COMPACT_WIDTH slots, whenever no sequence has more (else over all L). Above about 12 states
+# a pass costs about the square of its state count, below it the scan's own overhead
+# dominates: 7.3 ms over 20 states, 3.9 over 12, 2.9 over 8 at N = 4, T = 14000 on a 2-core
+# CPU; a sticky BP-HMM keeps a handful of states per sequence. Inactive features add only
+# exact zeros to the passes, so both paths compute the same numbers up to rounding.
 COMPACT_WIDTH = 12
 
 
@@ -275,8 +275,8 @@ def _compact(f, eta, ll_t):
 
 
 def _over_active(fn, f, eta, ll_t, compact):
-    """fn(order, f, eta, ll_t) on the compact features when every sequence's fit (order maps
-    slots to features), else on all L (order None)."""
+    """fn(order, f, eta, ll_t) on the compact features when every sequence's active features
+    fit in COMPACT_WIDTH slots (order maps slots to features), else on all L (order None)."""
     if not compact or f.shape[-1] <= COMPACT_WIDTH:
         return fn(None, f, eta, ll_t)
     fits = jnp.max(jnp.sum(f, -1)) <= COMPACT_WIDTH
