@@ -35,6 +35,7 @@ EXPECTED = {
     "bench_bphmm_speed": "python -m benchmarks.bench_bphmm --mode speed",
     "bench_bphmm_scale": "python -m benchmarks.bench_bphmm --mode scale",
     "bench_bphmm_mixing": "python -m benchmarks.bench_bphmm --mode mixing",
+    "bench_sweep": "python -m benchmarks.bench_sweep",
     "bench_observation": "python -m benchmarks.bench_observation",
     "bench_planning": "python -m benchmarks.bench_planning",
     "bench_exercise": "python -m benchmarks.bench_exercise",

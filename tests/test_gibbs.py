@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from inference import sweep as sweep_module
 from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming, relabel_first_appearance
 from models import emissions as em
 from models.bphmm import BPHMMConfig, FeatureMarkovChain
@@ -132,13 +133,11 @@ def test_same_seed_and_checkpoint_resume(tmp_path):
 def test_compact_forward_passes_give_the_same_chain(monkeypatch):
     """Whole sweeps (every move of TINY, L = 4) whose forward passes run over each sequence's
     active features whenever at most 3 are active, against passes over all L: the same chain."""
-    from inference import sweep as sw
-
     y, mask = tiny_data()
     kernel = BPHMMGibbs(TINY)
 
     def run(width, num_sweeps=12):
-        monkeypatch.setattr(sw, "COMPACT_WIDTH", width)
+        monkeypatch.setattr(sweep_module, "COMPACT_WIDTH", width)
         state = kernel.init(jax.random.PRNGKey(2), 0, None, (y, mask), {})
         sweep = jax.jit(lambda s: kernel.sample(s, (y, mask), {}))  # traced at this width
         active, out = [], []
