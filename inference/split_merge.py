@@ -60,12 +60,9 @@ def _tree_sum0(tree):
     return jax.tree.map(lambda a: jnp.sum(a, 0), tree)
 
 
-def _first_two(tree):
-    return jax.tree.map(lambda a: a[:2], tree)
-
-
 def _pair_code(z, ka, kb):
-    """0 where z == ka, 1 where z == kb, 2 elsewhere (a 3-state code for the statistics)."""
+    """0 where z == ka, 1 where z == kb, 2 elsewhere (out of range of the two states'
+    statistics: one-hot weights of zero, so no GEMM is spent on the other frames)."""
     return jnp.where(z == ka, 0, jnp.where(z == kb, 1, 2)).astype(jnp.int32)
 
 
@@ -81,10 +78,10 @@ def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp
     trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
     m = jnp.sum(f[:, jnp.stack([ka, kb])], 0)
     feat = jnp.sum(feature_log_marginal(m, num_seq, ibp_mass, num_feat))
-    stats, log_norm = fam.state_stats(data.y, data.mask, _pair_code(z, ka, kb), 3)
-    emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, _first_two(stats))))
+    stats, log_norm = fam.state_stats(data.y, data.mask, _pair_code(z, ka, kb), 2)
+    emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, stats)))
     if log_norm is not None:  # sequence offsets integrated out
-        emis = emis + jnp.sum(log_norm[:2])
+        emis = emis + jnp.sum(log_norm)
     return trans + feat + emis
 
 
@@ -194,13 +191,14 @@ def _run_stay_probability(merged, codes):
     return jnp.clip(1.0 - 1.0 / jnp.maximum(mean_run, 1.0), 0.5, 0.9999)
 
 
-def _half_stats(fam, y, mask, code):
-    """Per-sequence statistics ``[N, 2, ...]`` of the two halves (code 0 / 1; 2 = neither):
-    the family's plain ones, or with sequence offsets its per-sequence ones."""
+def _half_stats(fam, y, mask, code, num=2):
+    """Per-sequence statistics ``[N, num, ...]`` of the two halves (code 0 / 1; 2 = neither,
+    out of range: no weight; ``num=1``: of code 0 alone): the family's plain ones, or with
+    sequence offsets its per-sequence ones."""
     if fam.concentration is None:
-        return jax.vmap(lambda y, m, c: _first_two(fam.stats(y[None], m[None], c[None], 3)))(
+        return jax.vmap(lambda y, m, c: fam.stats(y[None], m[None], c[None], num))(
             y, mask, code)
-    return jax.tree.map(lambda a: a[:, :2], fam.family.sequence_stats(y, mask, code, 3))
+    return fam.family.sequence_stats(y, mask, code, num)
 
 
 def _pool(fam, seq):
@@ -252,8 +250,8 @@ def _half_log_marginals(fam, prior2, seq):
 
 def _whole_stats(fam, data, merged):
     """Per-sequence statistics ``[N, 1, ...]`` of all merged frames."""
-    code = jnp.where(merged, 0, 2).astype(jnp.int32)
-    return jax.tree.map(lambda a: a[:, :1], _half_stats(fam, data.y, data.mask, code))
+    code = jnp.where(merged, 0, 1).astype(jnp.int32)
+    return _half_stats(fam, data.y, data.mask, code, num=1)
 
 
 def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None):
