@@ -20,6 +20,7 @@ from scipy import stats as sps
 from scipy.special import multigammaln
 
 from models import emissions as em
+from models.emissions.wishart import weighted_sums
 
 NUM_DRAWS = 20_000
 NUM_SE = 5.0
@@ -604,3 +605,19 @@ def test_family_fast_paths_match_the_validated_functions(x64, emission):
     point = fam.point(post)
     np.testing.assert_array_equal(point[0], post.loc)
     np.testing.assert_allclose(point[1], post.scale / (post.dof + d + 1)[:, None, None])
+
+
+def test_weighted_sums_match_einsum_and_skip_empty_states():
+    """sum_t w[t,k] a[t,i] b[t,j] per state, with the GEMM of a state with no weight skipped:
+    exact zeros there, the contraction elsewhere, also under vmap (the skip becomes a select)."""
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.standard_normal((2, 50, 3)), jnp.float32)
+    b = jnp.asarray(rng.standard_normal((2, 50, 4)), jnp.float32)
+    w = jnp.asarray(rng.uniform(size=(2, 50, 3)), jnp.float32).at[..., 1].set(0.0)
+    got = weighted_sums(w, a, b)
+    want = np.einsum("ntk,nti,ntj->kij", np.asarray(w, np.float64), np.asarray(a, np.float64),
+                     np.asarray(b, np.float64))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert np.all(np.asarray(got[1]) == 0.0)
+    batched = jax.vmap(lambda w, a, b: weighted_sums(w[None], a[None], b[None]))(w, a, b)
+    np.testing.assert_allclose(batched.sum(0), want, rtol=1e-5, atol=1e-5)

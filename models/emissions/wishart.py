@@ -186,12 +186,16 @@ def weighted_sums(w: Array, a: Array, b: Array) -> Array:
 
     One [I, N*T] x [N*T, J] GEMM per state under lax.map: memory O(N*T*(I + J)), and
     about 3x faster on CPU than contracting the one-hot weights with [N*T, I*J] outer products.
+    A state with no weight skips its GEMM (its sums are exact zeros either way): most of the
+    sampler's L candidate states have no frames.
     """
     k, i, j = w.shape[-1], a.shape[-1], b.shape[-1]
     a, b = a.reshape(-1, i), b.reshape(-1, j)
 
     def one_state(wk):
-        return jnp.matmul(swap(a * wk[:, None]), b, precision=HIGHEST)
+        return lax.cond(jnp.any(wk != 0),
+                        lambda: jnp.matmul(swap(a * wk[:, None]), b, precision=HIGHEST),
+                        lambda: jnp.zeros((i, j), jnp.result_type(a, b, wk)))
 
     return lax.map(one_state, w.reshape(-1, k).T)
 
