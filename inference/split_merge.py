@@ -61,8 +61,8 @@ def _tree_sum0(tree):
 
 
 def _pair_code(z, ka, kb):
-    """0 where z == ka, 1 where z == kb, 2 elsewhere (out of range of the two states'
-    statistics: one-hot weights of zero, so no GEMM is spent on the other frames)."""
+    """0 where z == ka, 1 where z == kb, 2 elsewhere: out of range of the two states'
+    statistics, so those frames get no weight and no third state's sums are computed."""
     return jnp.where(z == ka, 0, jnp.where(z == kb, 1, 2)).astype(jnp.int32)
 
 
