@@ -19,14 +19,25 @@ differs too, and rows of different runs compare badly). Measured (Gaussian, 2-co
 tries) 298 ms, + hyper 280 ms, + swaps 277 ms; after them (and the split-merge's two-state
 chain in log-odds), a later and slower hour: 77, 173, 245, 223 and 224 ms.
 
+``--against REV``: this checkout's full sweep against the one at git revision REV (checked out
+in a temporary worktree), each in a process of its own importing its own code, from the same
+initial state; the two are timed one sweep each in turn, and their states are compared after
+every sweep (an exact speed change keeps them equal). Prints only; no result file.
+
 Usage: python -m benchmarks.bench_sweep [--emission gaussian|ar|both] [--sweeps 15]
-       [--by-move-set] [--quick]
+       [--by-move-set] [--against REV] [--quick]
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -98,15 +109,82 @@ def compare_compact(emission, num_frames, num_sweeps):
     return out
 
 
+def worker(emission, num_frames):
+    """One side of ``--against``: compile, warm up, then one sweep per line read from stdin,
+    answering "seconds hash-of-(features, states)"."""
+    y, mask, _ = six_state_data(emission, num_frames=num_frames)
+    config = BPHMMConfig(num_features=20, emission=emission, ar_bias=emission == "ar")
+    state, sweep, _, _ = compiled_kernel(config, y, mask, jax.random.PRNGKey(0))
+    for _ in range(10):
+        state = jax.block_until_ready(sweep(state, y, mask))
+    print("ready", flush=True)
+    for _ in sys.stdin:
+        state, seconds = timed(sweep, state, y, mask)
+        digest = hashlib.sha1(np.asarray(state.sweep.features).tobytes()
+                              + np.asarray(state.sweep.states).tobytes()).hexdigest()
+        print(seconds, digest, flush=True)
+
+
+def against(rev, emission, num_frames, num_sweeps):
+    """This checkout's sweep against revision ``rev``'s, in turn (see the module docstring)."""
+    here = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
+        other = Path(tmp) / "rev"
+        subprocess.run(["git", "-C", str(here), "worktree", "add", "--detach", "-q", str(other),
+                        rev], check=True)
+        try:
+            procs = {name: subprocess.Popen(
+                [sys.executable, "-u", __file__, "--worker", "--emission", emission,
+                 "--frames", str(num_frames)], cwd=root, stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(root)))
+                for name, root in ((rev, other), ("this checkout", here))}
+            for name, proc in procs.items():
+                if proc.stdout.readline().strip() != "ready":
+                    raise RuntimeError(f"the {name} worker failed to start")
+            times = {name: [] for name in procs}
+            same = True
+            for _ in range(num_sweeps):
+                digests = set()
+                for name, proc in procs.items():
+                    proc.stdin.write("\n")
+                    proc.stdin.flush()
+                    seconds, digest = proc.stdout.readline().split()
+                    times[name].append(float(seconds))
+                    digests.add(digest)
+                same &= len(digests) == 1
+            for proc in procs.values():
+                proc.stdin.close()
+                proc.wait()
+        finally:
+            subprocess.run(["git", "-C", str(here), "worktree", "remove", "--force", str(other)],
+                           check=False)
+    med = {name: 1e3 * np.median(t) for name, t in times.items()}
+    low = {name: 1e3 * np.min(t) for name, t in times.items()}
+    (a, b) = procs
+    print(f"{emission}: {a} {med[a]:.0f} ms (min {low[a]:.0f}), {b} {med[b]:.0f} ms "
+          f"(min {low[b]:.0f}): {a} / {b} {med[a] / med[b]:.2f}x (minima "
+          f"{low[a] / low[b]:.2f}x); same states and features in every sweep: {same}",
+          flush=True)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--emission", choices=("gaussian", "ar", "both"), default="both")
     parser.add_argument("--sweeps", type=int, default=15)
     parser.add_argument("--by-move-set", action="store_true")
+    parser.add_argument("--against", metavar="REV", help="compare with git revision REV")
+    parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--frames", type=int, help=argparse.SUPPRESS)
     common.add_arguments(parser)
     args = parser.parse_args(argv)
     num_frames, num_sweeps = (1000, 3) if args.quick else (14000, args.sweeps)
     emissions = ("gaussian", "ar") if args.emission == "both" else (args.emission,)
+    if args.worker:
+        return worker(args.emission, args.frames)
+    if args.against:
+        for emission in emissions:
+            against(args.against, emission, num_frames, num_sweeps)
+        return
     if args.by_move_set:
         for emission in emissions:
             by_move_set(emission, num_frames)
