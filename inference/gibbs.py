@@ -127,7 +127,9 @@ class BPHMMGibbs(MCMCKernel):
             transition_concentration=self._hyper(values, "transition_concentration", dtype),
             stickiness=self._hyper(values, "stickiness", dtype),
             log_lik=None, log_marginal=None)
-        return sw.refresh(gs, data, fam)
+        # Every likelihood column, so that a start state suits sequential and vectorized
+        # chains alike (a vectorized sweep reads all of them, sw.sweep).
+        return sw.refresh(gs, data, fam, batched=True)
 
     def _emission(self, values):
         params = self._family.params_cls(*[values[s] for s in self._param_sites])
@@ -288,12 +290,14 @@ class BPHMMGibbs(MCMCKernel):
         """One sweep of every move (numpyro's MCMCKernel API)."""
         data = self._data(model_args, model_kwargs)
         if jnp.ndim(state.iteration) == 1:  # chain_method="vectorized": a batch of chains
-            return jax.vmap(self._sweep_once, in_axes=(0, None))(state, data)
+            return jax.vmap(partial(self._sweep_once, batched=True),
+                            in_axes=(0, None))(state, data)
         return self._sweep_once(state, data)
 
-    def _sweep_once(self, state, data):
+    def _sweep_once(self, state, data, batched=False):
         rng_key, key_sweep = jax.random.split(state.rng_key)
-        gs, info = sw.sweep(key_sweep, state.sweep, data, self.config, self._family)
+        gs, info = sw.sweep(key_sweep, state.sweep, data, self.config, self._family,
+                            batched=batched)
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
 
 
@@ -761,8 +765,11 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
 
     total = num_warmup + num_samples
     every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
+    # The chain method too: a vectorized sweep expects every likelihood column in the saved
+    # state, a sequential one leaves the unused features' out (sw.log_lik_columns).
     run_id = {"config": config, "shape": tuple(y.shape), "num_warmup": num_warmup,
               "num_samples": num_samples, "num_chains": num_chains, "thinning": thinning,
+              "chain_method": chain_method,
               "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(
                   key.dtype, jax.dtypes.prng_key) else key).tolist()}
     state, done, kept, mcmc = None, 0, [], None
@@ -771,7 +778,7 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
             saved = pickle.load(fh)
         if saved["run"] != run_id:
             raise ValueError(f"checkpoint {checkpoint} belongs to a different run "
-                             f"(config, data shape, sizes or key differ)")
+                             f"(config, data shape, sizes, chain method or key differ)")
         state = jax.tree.map(jnp.asarray, saved["state"])
         done, kept = saved["done"], saved["kept"]
     while done < total and (stop_after is None or done < stop_after):

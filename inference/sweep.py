@@ -44,7 +44,8 @@ best active state of every frame has scaled likelihood 1 and nothing underflows 
 ``omega`` is kept in ``[tiny, 1 - eps]`` and ``eta`` >= tiny so logs stay finite. The passes
 run over each sequence's active features alone, gathered into ``COMPACT_WIDTH`` slots, when
 every sequence fits (:func:`marginal`, :func:`sample_states`): the same numbers up to rounding
-at about half the cost.
+at about half the cost. The likelihood cache holds the columns of the features in use, plus
+those step 1 proposes to switch on (:func:`log_lik_columns`): the same numbers exactly.
 """
 
 from __future__ import annotations
@@ -210,6 +211,49 @@ class EmissionFamily:
                             jnp.asarray(c, params.cov.dtype))
 
 
+# The likelihood cache [T, N, L] holds the columns of the features that some sequence uses:
+# the only ones a sweep reads, apart from step 1's proposals to switch on an unused feature,
+# whose columns it computes first (:func:`sweep`). A column costs the same whether its feature
+# is used or not, and most of the L candidates are unused, so the used ones are gathered into
+# the smallest of ``widths`` slots that holds them (else all L are computed). The other
+# columns are NaN, so that a read of one would show. Each state's column is computed by the
+# same per-state function either way (the families map over states), so the numbers are
+# those of the all-L computation.
+REFRESH_WIDTHS = (8, 16)  # a sticky BP-HMM uses a handful of its L candidates
+PROPOSAL_WIDTHS = (1, 4)  # step 1 proposes about one unused feature per sweep
+
+
+def _take_features(emission, index):
+    """The parameters of the features ``index`` (params or OffsetParams)."""
+    if isinstance(emission, OffsetParams):
+        return emission._replace(params=_take_features(emission.params, index),
+                                 offsets=emission.offsets[:, index])
+    return jax.tree.map(lambda a: a[index], emission)
+
+
+def log_lik_columns(fam, emission, wanted, data, widths=REFRESH_WIDTHS):
+    """``[T, N, L]`` frame log-likelihoods of the ``wanted`` [L] features (time-major, the
+    sweep's cache); the columns of other features are NaN, or computed when all L are."""
+    num_feat = wanted.shape[0]
+    widths = [w for w in widths if w < num_feat]
+
+    def every():
+        return jnp.swapaxes(fam.state_log_likelihood(emission, data.y, data.mask), 0, 1)
+
+    def gathered(width):
+        def run():
+            index = jnp.argsort(~wanted, stable=True)[:width]  # wanted features first
+            ll = fam.state_log_likelihood(_take_features(emission, index), data.y, data.mask)
+            full = jnp.full(ll.shape[:2] + (num_feat,), jnp.nan, ll.dtype)
+            return jnp.swapaxes(full.at[..., index].set(ll), 0, 1)
+        return run
+
+    if not widths:
+        return every()
+    branch = jnp.sum(jnp.sum(wanted) > jnp.asarray(widths))  # len(widths): all L
+    return lax.switch(branch, [gathered(w) for w in widths] + [every])
+
+
 def make_data(family: EmissionFamily, y, mask) -> SweepData:
     """The data with masked frames zeroed, and the masks every move needs."""
     mask = jnp.asarray(mask, bool)
@@ -373,6 +417,23 @@ def collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass):
 # Step 1: features
 
 
+def _feature_draws(key, shape, dtype):
+    """Step 1's uniforms ``[L, N]``: (Gibbs or acceptance draws, MH proposal draws)."""
+    num_seq, num_feat = shape
+    k_u, k_prop = jax.random.split(key)
+    return (jax.random.uniform(k_u, (num_feat, num_seq), dtype=dtype),
+            jax.random.uniform(k_prop, (num_feat, num_seq), dtype=dtype))
+
+
+def unused_features_scored(key, f, omega, mh_below, dtype):
+    """[L] the features that no sequence uses and whose forward pass step 1
+    (:func:`update_features` with the same key) will run: a Gibbs update, or some sequence
+    proposing to switch it on. Known in advance: step 1 changes column k of f only at k."""
+    _, u_prop = _feature_draws(key, f.shape, dtype)
+    proposed = (omega >= mh_below) | jnp.any(u_prop < omega[:, None], axis=1)
+    return proposed & ~jnp.any(f, axis=0)
+
+
 def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
     """Step 1: each ``f_ik`` given everything else, ``z`` summed out, sequentially over k and
     vectorised over sequences (given omega_k the sequences' entries are independent); returns
@@ -388,11 +449,9 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
     ``ibp_mass / (L N)``, so it is skipped almost always. ``skip=False`` computes it every
     time (the reference path of the tests: same draws).
     """
-    num_seq, num_feat = f.shape
+    num_feat = f.shape[1]
     prior_logit = jnp.log(omega) - jnp.log1p(-omega)
-    k_u, k_prop = jax.random.split(key)
-    u = jax.random.uniform(k_u, (num_feat, num_seq), dtype=eta.dtype)
-    u_prop = jax.random.uniform(k_prop, (num_feat, num_seq), dtype=eta.dtype)
+    u, u_prop = _feature_draws(key, f.shape, eta.dtype)
 
     def body(k, carry):
         f, cur, flips = carry
@@ -716,16 +775,23 @@ def ibp_mass_posterior(omega, prior):
 # The sweep
 
 
-def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily) -> GibbsState:
-    """Recompute the caches (log-likelihood and forward marginal) from the parameters."""
-    ll_t = jnp.swapaxes(fam.state_log_likelihood(state.emission, data.y, data.mask), 0, 1)
+def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
+            batched: bool = False) -> GibbsState:
+    """Recompute the caches (log-likelihood and forward marginal) from the parameters: the
+    likelihood columns of the features some sequence uses (:func:`log_lik_columns`), or of
+    all L when ``batched`` (under vmap every branch of the choice of width would run)."""
+    ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
+                           () if batched else REFRESH_WIDTHS)
     return state._replace(log_lik=ll_t, log_marginal=marginal(
         state.features, state.transition_weights, ll_t))
 
 
 def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
-          fam: EmissionFamily) -> tuple[GibbsState, SweepInfo]:
-    """One full sweep (see the module docstring); pure, jit-able, static shapes."""
+          fam: EmissionFamily, *, batched: bool = False) -> tuple[GibbsState, SweepInfo]:
+    """One full sweep (see the module docstring); pure, jit-able, static shapes.
+
+    batched: the sweep runs under vmap (vectorized chains), where both branches of a
+    ``lax.cond`` run: the likelihood cache then holds every column (:func:`refresh`)."""
     from inference import split_merge  # imports this module's collapsed densities
 
     moves = config.moves
@@ -740,7 +806,13 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         fam = fam.with_concentration(params.concentration)
     info = empty_info(dtype, 3 if has_offsets else 2)
 
-    if "features" in moves:
+    if "features" in moves and not batched:
+        # The cache lacks the unused features' columns (log_lik_columns): step 1 gets those
+        # it will score (about one per sweep).
+        extra = unused_features_scored(k_feat, f, omega, config.feature_mh_below, dtype)
+        ll_t = lax.cond(jnp.any(extra), lambda: jnp.where(
+            extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
+            lambda: ll_t)
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
                                         config.feature_mh_below)
         info = info._replace(feature_flips=flips)
@@ -793,7 +865,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
-    return refresh(new, data, fam), info
+    return refresh(new, data, fam, batched=batched), info
 
 
 def validate_data(y, mask, config):

@@ -1,5 +1,6 @@
 """fit_bphmm end to end: recovery, determinism, checkpoint resume, chains, outputs, bad input."""
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -130,26 +131,34 @@ def test_same_seed_and_checkpoint_resume(tmp_path):
 
 
 @pytest.mark.slow  # two sweep compiles (about a minute); the default run checks each pass
-def test_compact_forward_passes_give_the_same_chain(monkeypatch):
-    """Whole sweeps (every move of TINY, L = 4) whose forward passes run over each sequence's
-    active features whenever at most 3 are active, against passes over all L: the same chain."""
+def test_compact_passes_and_partial_cache_give_the_same_chain(monkeypatch):
+    """Whole sweeps (every move of TINY at L = 8) whose forward passes run over each
+    sequence's active features whenever at most 3 are active, and whose likelihood cache
+    holds only the used features' columns (gathered into 5 slots when at most 5 are used,
+    step 1's unused proposals into 1), against passes over all L and a full cache: the same
+    chain."""
     y, mask = tiny_data()
-    kernel = BPHMMGibbs(TINY)
+    kernel = BPHMMGibbs(dataclasses.replace(TINY, num_features=8))
 
-    def run(width, num_sweeps=12):
+    def run(width, refresh_widths, proposal_widths, num_sweeps=12):
         monkeypatch.setattr(sweep_module, "COMPACT_WIDTH", width)
+        monkeypatch.setattr(sweep_module, "REFRESH_WIDTHS", refresh_widths)
+        monkeypatch.setattr(sweep_module, "PROPOSAL_WIDTHS", proposal_widths)
         state = kernel.init(jax.random.PRNGKey(2), 0, None, (y, mask), {})
-        sweep = jax.jit(lambda s: kernel.sample(s, (y, mask), {}))  # traced at this width
-        active, out = [], []
+        sweep = jax.jit(lambda s: kernel.sample(s, (y, mask), {}))  # traced at these widths
+        active, used, out = [], [], []
         for _ in range(num_sweeps):
             state = sweep(state)
             active.append(int(np.max(np.sum(state.sweep.features, -1))))
+            used.append(int(np.sum(np.any(state.sweep.features, 0))))
             out.append(state.sweep)
-        return active, out
+        return active, used, out
 
-    active, compact = run(3)
-    _, reference = run(1000)
+    active, used, compact = run(3, (5,), (1,))
+    _, _, reference = run(1000, (), ())
     assert min(active) <= 3 < max(active), active  # both paths ran
+    assert min(used) <= 5 < max(used), used  # both caches ran
+    assert any(np.isnan(s.log_lik).any() for s in compact)  # the partial cache was used
     for a, b in zip(compact, reference):
         np.testing.assert_array_equal(a.features, b.features)
         np.testing.assert_array_equal(a.states, b.states)

@@ -152,6 +152,69 @@ def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_belo
         assert chi_square_pvalue(counts, [probs[c] for c in cells]) > P_FLOOR
 
 
+def test_feature_step_reads_only_the_columns_it_is_given():
+    """The sweep's likelihood cache lacks the unused features' columns (NaN there,
+    sweep.log_lik_columns); step 1 gets those that unused_features_scored names for its key.
+    Feature 3 is unused and takes the MH kernel with a proposal in most draws: step 1 on that
+    partial cache must give exactly the draws it gives on the full one, and the test must see
+    keys with and without a proposal (else it would not tell)."""
+    eta, ll, _ = tiny_problem(4, num_feat=4)
+    omega = np.array([0.3, 0.7, 0.05, 0.4])
+    mh_below = 0.5
+    f0 = np.array([[True, False, True, False], [False, True, False, False]])
+    used = f0.any(0)
+    cur = g.marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
+    keys = jax.random.split(jax.random.PRNGKey(5), 500)
+
+    def step(key, cache):
+        return g.update_features(key, jnp.asarray(f0), cur, jnp.asarray(omega),
+                                 jnp.asarray(eta), cache, mh_below)
+
+    def partial_cache(key):
+        extra = g.unused_features_scored(key, jnp.asarray(f0), jnp.asarray(omega), mh_below,
+                                         jnp.asarray(ll).dtype)
+        cache = jnp.where(jnp.asarray(used) | extra, jnp.asarray(ll), jnp.nan)
+        return step(key, cache), extra
+
+    (f_p, cur_p, flips_p), extra = jax.jit(jax.vmap(partial_cache))(keys)
+    f_full, cur_full, flips_full = jax.jit(jax.vmap(lambda k: step(k, jnp.asarray(ll))))(keys)
+    extra = np.asarray(extra)
+    assert not extra[:, :3].any() and 0.2 < extra[:, 3].mean() < 0.8
+    np.testing.assert_array_equal(np.asarray(f_p), np.asarray(f_full))
+    np.testing.assert_array_equal(np.asarray(cur_p), np.asarray(cur_full))
+    np.testing.assert_array_equal(np.asarray(flips_p), np.asarray(flips_full))
+    assert np.asarray(f_p)[:, :, 3].any(), "feature 3 was never switched on: nothing tested"
+
+
+@pytest.mark.parametrize("emission,offsets", [("gaussian", None), ("gaussian", 0.5),
+                                              ("ar", None), ("ar", 0.5)])
+def test_log_lik_columns_are_the_all_feature_columns(emission, offsets):
+    """The wanted features' columns, gathered into 2 slots, are bit for bit the columns of
+    the all-L computation; the others are NaN. With more wanted features than slots, every
+    column is computed."""
+    from models.bphmm import BPHMMConfig
+
+    config = BPHMMConfig(num_features=5, emission=emission, ar_bias=emission == "ar",
+                         sequence_effects=offsets)
+    fam = g.EmissionFamily(config)
+    rng = np.random.default_rng(0)
+    y = jnp.asarray(rng.normal(size=(3, 40, 2)), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=(3, 40)) > 0.1)
+    data = g.make_data(fam, y, mask)
+    params = fam.sample(jax.random.PRNGKey(1), fam.prior(data, 5))
+    if offsets is not None:
+        params = g.OffsetParams(params, jnp.asarray(rng.normal(size=(3, 5, 2)), jnp.float32),
+                                jnp.float32(offsets))
+    full = np.asarray(jnp.swapaxes(fam.state_log_likelihood(params, data.y, data.mask), 0, 1))
+    wanted = np.array([False, True, False, False, True])
+    got = np.asarray(jax.jit(lambda w: g.log_lik_columns(fam, params, w, data, (2,)))(wanted))
+    np.testing.assert_array_equal(got[..., wanted], full[..., wanted])
+    assert np.isnan(got[..., ~wanted]).all()
+    wanted[2] = True  # 3 > 2 slots: all L
+    got = np.asarray(jax.jit(lambda w: g.log_lik_columns(fam, params, w, data, (2,)))(wanted))
+    np.testing.assert_array_equal(got, full)
+
+
 def test_eta_update_moments():
     num_seq, num_feat, num_frames = 2, 4, 30
     rng = np.random.default_rng(2)
