@@ -5,7 +5,7 @@ The speed benchmark's data and kernel (``benchmarks.bench_bphmm.six_state_data``
 ``compiled_kernel``: 4 x 14000 x 9, L = 20, six behaviours).
 
 Default: the full sweep (every move) compiled twice, with the forward passes and FFBS over
-each sequence's active features (``inference.sweep.COMPACT_WIDTH``, the default) and over all L
+each sequence's active features (``inference.sweep.COMPACT_WIDTHS``, the default) and over all L
 (the reference path), 10 sweeps to warm up, then both timed on the same states, interleaved
 (this machine's speed drifts by up to 2x within minutes, so only same-run ratios compare).
 Prints the medians, the minima and their ratio, checks that both give the same next state, and
@@ -79,12 +79,12 @@ def compare_compact(emission, num_frames, num_sweeps):
     y, mask, _ = six_state_data(emission, num_frames=num_frames)
     config = BPHMMConfig(num_features=20, emission=emission, ar_bias=emission == "ar")
     state, compact, _, _ = compiled_kernel(config, y, mask, jax.random.PRNGKey(0))
-    width = sw.COMPACT_WIDTH
-    sw.COMPACT_WIDTH = 10**9  # read when the sweep is traced: this one runs over all L
+    widths = sw.COMPACT_WIDTHS
+    sw.COMPACT_WIDTHS = ()  # read when the sweep is traced: this one runs over all L
     try:
         _, full, _, _ = compiled_kernel(config, y, mask, jax.random.PRNGKey(0))
     finally:
-        sw.COMPACT_WIDTH = width
+        sw.COMPACT_WIDTHS = widths
     for _ in range(10):
         state = jax.block_until_ready(compact(state, y, mask))
     t_compact, t_full, same = [], [], True

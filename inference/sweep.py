@@ -42,7 +42,7 @@ Numerics: forward passes run in scaled probability space with a per-frame shift 
 maximum log-likelihood over the features active in the configuration being scored, so the
 best active state of every frame has scaled likelihood 1 and nothing underflows to 0/0.
 ``omega`` is kept in ``[tiny, 1 - eps]`` and ``eta`` >= tiny so logs stay finite. The passes
-run over each sequence's active features alone, gathered into ``COMPACT_WIDTH`` slots, when
+run over each sequence's active features alone, gathered into ``COMPACT_WIDTHS`` slots, when
 every sequence fits (:func:`marginal`, :func:`sample_states`): the same numbers up to rounding
 at about half the cost. The likelihood cache holds the columns of the features in use, plus
 those step 1 proposes to switch on (:func:`log_lik_columns`): the same numbers exactly.
@@ -300,18 +300,25 @@ def _marginal_all(f, eta, ll_t):
 
 
 # The forward passes run over each sequence's active features alone, gathered into the first
-# COMPACT_WIDTH slots, whenever no sequence has more (else over all L). Above about 12 states
-# a pass costs about the square of its state count, below it the scan's own overhead
-# dominates: 7.3 ms over 20 states, 3.9 over 12, 2.9 over 8 at N = 4, T = 14000 on a 2-core
-# CPU; a sticky BP-HMM keeps a handful of states per sequence. Inactive features add only
-# exact zeros to the passes, so both paths compute the same numbers up to rounding.
-COMPACT_WIDTH = 12
+# W slots for the narrowest W of COMPACT_WIDTHS that no sequence exceeds (else over all L).
+# Above about 12 states a pass costs about the square of its state count, below it the
+# scan's own overhead dominates: 7.3 ms over 20 states, 3.9 over 12, 2.9 over 8 at N = 4,
+# T = 14000 on a 2-core CPU; a sticky BP-HMM keeps a handful of states per sequence. Inactive
+# features add only exact zeros to the passes, so every path computes the same numbers up to
+# rounding (the same to the bit between widths 8 and 12 in the runs measured). Each width
+# compiles passes of its own, so the narrower ones run only where L is at least twice theirs.
+COMPACT_WIDTHS = (8, 12)
 
 
-def _compact(f, eta, ll_t):
-    """(order [N, W], f, eta, ll_t) restricted to W = COMPACT_WIDTH slots per sequence: its
-    active features first, in index order, then inactive ones (which stay inactive)."""
-    order = jnp.argsort(~f, axis=-1, stable=True)[:, :COMPACT_WIDTH]
+def _compact_widths(num_feat):
+    *narrow, widest = COMPACT_WIDTHS or (num_feat,)
+    return [w for w in narrow if 2 * w <= num_feat] + ([widest] if widest < num_feat else [])
+
+
+def _compact(f, eta, ll_t, width):
+    """(order [N, W], f, eta, ll_t) restricted to W = width slots per sequence: its active
+    features first, in index order, then inactive ones (which stay inactive)."""
+    order = jnp.argsort(~f, axis=-1, stable=True)[:, :width]
     eta_c = jnp.take_along_axis(jnp.take_along_axis(eta, order[:, :, None], 1),
                                 order[:, None, :], 2)
     return (order, jnp.take_along_axis(f, order, -1), eta_c,
@@ -319,12 +326,18 @@ def _compact(f, eta, ll_t):
 
 
 def _over_active(fn, f, eta, ll_t, compact):
-    """fn(order, f, eta, ll_t) on the compact features when every sequence's active features
-    fit in COMPACT_WIDTH slots (order maps slots to features), else on all L (order None)."""
-    if not compact or f.shape[-1] <= COMPACT_WIDTH:
+    """fn(order, f, eta, ll_t) on the compact features in the narrowest width of
+    COMPACT_WIDTHS that every sequence's active features fit (order maps slots to features),
+    else on all L (order None)."""
+    widths = _compact_widths(f.shape[-1]) if compact else []
+    if not widths:
         return fn(None, f, eta, ll_t)
-    fits = jnp.max(jnp.sum(f, -1)) <= COMPACT_WIDTH
-    return lax.cond(fits, lambda: fn(*_compact(f, eta, ll_t)), lambda: fn(None, f, eta, ll_t))
+
+    def on(width):
+        return lambda: fn(*_compact(f, eta, ll_t, width))
+
+    branch = jnp.sum(jnp.max(jnp.sum(f, -1)) > jnp.asarray(widths))  # len(widths): all L
+    return lax.switch(branch, [on(w) for w in widths] + [lambda: fn(None, f, eta, ll_t)])
 
 
 def marginal(f, eta, ll_t, *, compact=True):
@@ -806,13 +819,14 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         fam = fam.with_concentration(params.concentration)
     info = empty_info(dtype, 3 if has_offsets else 2)
 
-    if "features" in moves and not batched:
-        # The cache lacks the unused features' columns (log_lik_columns): step 1 gets those
-        # it will score (about one per sweep).
-        extra = unused_features_scored(k_feat, f, omega, config.feature_mh_below, dtype)
-        ll_t = lax.cond(jnp.any(extra), lambda: jnp.where(
-            extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
-            lambda: ll_t)
+    if "features" in moves:
+        if not batched:  # a batched sweep's cache holds every column (refresh)
+            # The cache lacks the unused features' columns (log_lik_columns): step 1 gets
+            # those it will score (about one per sweep).
+            extra = unused_features_scored(k_feat, f, omega, config.feature_mh_below, dtype)
+            ll_t = lax.cond(jnp.any(extra), lambda: jnp.where(
+                extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
+                lambda: ll_t)
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
                                         config.feature_mh_below)
         info = info._replace(feature_flips=flips)

@@ -140,8 +140,8 @@ def test_compact_passes_and_partial_cache_give_the_same_chain(monkeypatch):
     y, mask = tiny_data()
     kernel = BPHMMGibbs(dataclasses.replace(TINY, num_features=8))
 
-    def run(width, refresh_widths, proposal_widths, num_sweeps=12):
-        monkeypatch.setattr(sweep_module, "COMPACT_WIDTH", width)
+    def run(widths, refresh_widths, proposal_widths, num_sweeps=12):
+        monkeypatch.setattr(sweep_module, "COMPACT_WIDTHS", widths)
         monkeypatch.setattr(sweep_module, "REFRESH_WIDTHS", refresh_widths)
         monkeypatch.setattr(sweep_module, "PROPOSAL_WIDTHS", proposal_widths)
         state = kernel.init(jax.random.PRNGKey(2), 0, None, (y, mask), {})
@@ -154,8 +154,8 @@ def test_compact_passes_and_partial_cache_give_the_same_chain(monkeypatch):
             out.append(state.sweep)
         return active, used, out
 
-    active, used, compact = run(3, (5,), (1,))
-    _, _, reference = run(1000, (), ())
+    active, used, compact = run((3,), (5,), (1,))
+    _, _, reference = run((), (), ())
     assert min(active) <= 3 < max(active), active  # both paths ran
     assert min(used) <= 5 < max(used), used  # both caches ran
     assert any(np.isnan(s.log_lik).any() for s in compact)  # the partial cache was used

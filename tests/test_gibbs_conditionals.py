@@ -39,12 +39,13 @@ def tiny_problem(seed, num_seq=2, num_frames=5, num_feat=3):
     return eta, ll, omega
 
 
-@pytest.mark.parametrize("width", [None, 2])
-def test_marginal_matches_enumeration(x64, monkeypatch, width):
-    """width 2: the forward passes over each sequence's active features alone (the compact
-    path) when no sequence has more than 2, else over all 3 (both paths run below)."""
-    if width is not None:
-        monkeypatch.setattr(g, "COMPACT_WIDTH", width)
+@pytest.mark.parametrize("widths", [None, (2,), (1, 2)])
+def test_marginal_matches_enumeration(x64, monkeypatch, widths):
+    """widths (2,): the forward passes over each sequence's active features alone (the
+    compact path) when no sequence has more than 2, else over all 3; (1, 2): also over 1 slot
+    when no sequence has more than 1 (every path runs below)."""
+    if widths is not None:
+        monkeypatch.setattr(g, "COMPACT_WIDTHS", widths)
     eta, ll, _ = tiny_problem(0)
     configs = [np.array(c, bool) for c in itertools.product([0, 1], repeat=3)]
     for c1, c2 in zip(configs, configs[::-1]):
@@ -57,7 +58,7 @@ def test_marginal_matches_enumeration(x64, monkeypatch, width):
 def test_compact_state_draws_are_the_all_feature_draws(x64, monkeypatch):
     """FFBS over each sequence's active features (mapped back to their labels) draws the same
     paths from the same uniforms as FFBS over all L, whichever path runs."""
-    monkeypatch.setattr(g, "COMPACT_WIDTH", 2)
+    monkeypatch.setattr(g, "COMPACT_WIDTHS", (2,))
     eta, ll, _ = tiny_problem(5, num_seq=3, num_frames=12, num_feat=4)
     usable = np.ones((3, 12), bool)
     usable[1, 4] = False
@@ -117,7 +118,7 @@ def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_belo
     2 take the MH kernel (feature 2's proposal changes nothing in most draws). width 2: the
     compact forward passes whenever they fit (sequence 0 starts with 2 features of 3)."""
     if width is not None:
-        monkeypatch.setattr(g, "COMPACT_WIDTH", width)
+        monkeypatch.setattr(g, "COMPACT_WIDTHS", (width,))
     eta, ll, omega = tiny_problem(1)
     if mh_below:
         omega = np.array([0.3, 0.7, 0.05])

@@ -1,0 +1,140 @@
+"""Why the testbed's chains disagree (issue 10: R-hat above 1.1 on the pipeline's fit).
+
+Runs the pipeline's BP-HMM fit of the driver testbed (``experiments.pipeline.fit_states`` at
+the given scale and seed: four chains, default profile, Gaussian emissions on 12-frame
+blocks with sequence offsets) and, at each chain's last draw:
+
+1. the collapsed log posterior ``log p(y, F, z | hyperparameters)``
+   (:func:`inference.sweep.collapsed_log_posterior`, every chain at the best chain's
+   hyperparameters, so that the numbers compare) and the states each chain uses per sequence
+   with the true behaviour each one mostly covers;
+2. the best single swap of the swap move (two features exchange their labels in one
+   sequence, :func:`inference.split_merge.swap_once`): its change in the collapsed target;
+3. the chain relabelled onto the best chain's correspondence: each (sequence, state) of the
+   chain takes the label of the best chain's state that holds most of its frames (z itself
+   unchanged), and the collapsed log posterior of the result.
+
+Measured (seed 0, default scale, 2026-12-21; the fit of ``make reproduce``, R-hat 1.26 for
+num_active_states and 1.64 for obs_log_lik). Chain 1 is best. Chains 0, 2 and 3 score 235,
+144 and 91 nats lower. In chains 0 and 2 one state holds console for drivers 0 and 2 and phone
+for drivers 1 and 3 (the offsets absorb the postures), and phone or console has a second,
+small state elsewhere, so the labels disagree across sequences. No single swap gains more
+than 4.4 nats. Relabelled onto chain 1's states at fixed z, the chains score 215, 439 and 109
+nats below themselves: the transition frames would have to move too. They sit in the small
+states that the relabelling moves, and only a new segmentation moves them. So the modes
+differ in several states of several sequences at once, with their frames. The swap and
+split-merge moves hold z fixed outside the moved states, and so they do not connect them.
+(By hand, relabelling only chain 0's phone and console states in sequences 1 and 3 scores
+63 nats below chain 0, for the same reason.)
+
+Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from inference import split_merge as sm
+from inference import sweep as sw
+
+
+def relabel_onto(z, f, z_ref, mask):
+    """z and f with each (sequence, state) relabelled to the reference state that holds most
+    of its frames (states of one sequence that map to one reference state are merged)."""
+    z_new, f_new = np.array(z), np.zeros_like(f)
+    for i in range(z.shape[0]):
+        for k in np.unique(z[i][mask[i]]):
+            here = (z[i] == k) & mask[i]
+            target = np.bincount(z_ref[i][here]).argmax()
+            z_new[i][z[i] == k] = target
+            f_new[i, target] = True
+    return z_new, f_new
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scale", default="default")
+    args = parser.parse_args(argv)
+
+    from experiments import pipeline
+    from models import driving
+    from models.recordings import standardise
+
+    s = pipeline.scale_settings(args.scale)
+    config = driving.TestbedConfig()
+    k_demo, k_fit = jax.random.split(jax.random.PRNGKey(args.seed), 8)[:2]
+    demos = driving.demonstrations(k_demo, config, s["num_sequences"], s["num_frames"])
+    y, _ = standardise(demos.y, demos.mask)
+    y = np.where(demos.mask[..., None], y, 0.0)
+    fit, bp_config, *_ = pipeline.fit_states(k_fit, y, demos.mask, s, config.epoch_frames)
+    block = s["block_frames"]
+    mask = np.asarray(fit.mask)
+    truth = np.asarray(demos.behaviour)[:, ::block][:, :mask.shape[1]]
+    print("diagnostics:", fit.diagnostics["rhat"])
+
+    fam = sw.EmissionFamily(bp_config)
+    data = sw.make_data(fam, jnp.asarray(fit.data), jnp.asarray(mask))
+    prior = fam.prior(data, bp_config.num_features)
+    prior2 = jax.tree.map(lambda a: a[:2], prior)
+    last = {k: np.asarray(v[:, -1]) for k, v in fit.samples.items()}
+    num_chains = last["states"].shape[0]
+
+    def hypers(c):
+        return tuple(float(last[n][c]) if n in last else float(getattr(bp_config, n))
+                     for n in ("transition_concentration", "stickiness", "ibp_mass"))
+
+    @jax.jit
+    def score(f, z, g, k, m):
+        return sum(sw.collapsed_log_posterior(f, z, data, fam, prior, g, k, m))
+
+    @jax.jit
+    def swap_gain(f, z, i, ka, kb, g, k, m):
+        zi = z[i]
+        z_new = z.at[i].set(jnp.where(zi == ka, kb, jnp.where(zi == kb, ka, zi)))
+        f_new = f.at[i, ka].set(f[i, kb]).at[i, kb].set(f[i, ka])
+
+        def target(fc, zc):
+            return sm.collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, g, k, m)
+
+        return target(f_new, z_new) - target(f, z)
+
+    def as_jax(f, z):
+        return jnp.asarray(f).astype(bool), jnp.asarray(z).astype(jnp.int32)
+
+    lp0 = [float(score(*as_jax(last["features"][c], last["states"][c]), *hypers(c)))
+           for c in range(num_chains)]
+    best = int(np.argmax(lp0))
+    h = hypers(best)
+    lp = [float(score(*as_jax(last["features"][c], last["states"][c]), *h))
+          for c in range(num_chains)]
+    for c in range(num_chains):
+        f, z = last["features"][c].astype(bool), last["states"][c]
+        print(f"chain {c}: log posterior {lp[c]:.1f} ({lp[c] - lp[best]:+.1f} against chain "
+              f"{best}); states per sequence with the behaviour each mostly covers:")
+        for k in np.unique(z[mask]):
+            per = [int(np.sum((z[i] == k) & mask[i])) for i in range(z.shape[0])]
+            top = [driving.BEHAVIOURS[np.bincount(truth[i][(z[i] == k) & mask[i]]).argmax()]
+                   if per[i] else "-" for i in range(z.shape[0])]
+            print(f"  {k:2d}: {per} {top}")
+        used = np.flatnonzero(f.any(0))
+        others = [(i, a, b) for i in range(f.shape[0]) for a in used for b in used
+                  if a < b and (f[i, a] or f[i, b])]
+        gains = [float(swap_gain(*as_jax(f, z), i, a, b, *h)) for i, a, b in others]
+        j = int(np.argmax(gains))
+        print(f"  best single swap: sequence {others[j][0]}, features {others[j][1]} <-> "
+              f"{others[j][2]}: {gains[j]:+.1f} nats")
+        if c != best:
+            z_r, f_r = relabel_onto(z, f, last["states"][best], mask)
+            lp_r = float(score(*as_jax(f_r, z_r), *h))
+            print(f"  relabelled onto chain {best}'s states at fixed z: {lp_r:.1f} "
+                  f"({lp_r - lp[c]:+.1f} against this chain, {lp_r - lp[best]:+.1f} against "
+                  f"chain {best})")
+
+
+if __name__ == "__main__":
+    main()
