@@ -220,7 +220,7 @@ class EmissionFamily:
 # same per-state function either way (the families map over states), so the numbers are
 # those of the all-L computation.
 REFRESH_WIDTHS = (8, 16)  # a sticky BP-HMM uses a handful of its L candidates
-PROPOSAL_WIDTHS = (1, 4)  # step 1 proposes about one unused feature per sweep
+PROPOSAL_WIDTHS = (1, 4)  # step 1 scores 1.8 unused features a sweep (L = 20, measured)
 
 
 def _take_features(emission, index):
@@ -311,6 +311,7 @@ COMPACT_WIDTHS = (8, 12)
 
 
 def _compact_widths(num_feat):
+    """The widths of COMPACT_WIDTHS that compile at L = num_feat (none: all L always)."""
     *narrow, widest = COMPACT_WIDTHS or (num_feat,)
     return [w for w in narrow if 2 * w <= num_feat] + ([widest] if widest < num_feat else [])
 
@@ -822,7 +823,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     if "features" in moves:
         if not batched:  # a batched sweep's cache holds every column (refresh)
             # The cache lacks the unused features' columns (log_lik_columns): step 1 gets
-            # those it will score (about one per sweep).
+            # those it will score (two or so per sweep).
             extra = unused_features_scored(k_feat, f, omega, config.feature_mh_below, dtype)
             ll_t = lax.cond(jnp.any(extra), lambda: jnp.where(
                 extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
