@@ -789,13 +789,19 @@ def ibp_mass_posterior(omega, prior):
 # The sweep
 
 
+def _refresh_widths(num_feat, batched):
+    """The widths of REFRESH_WIDTHS that apply (none: the cache holds every column); none
+    when ``batched``, since under vmap every branch of the choice of width would run."""
+    return () if batched else tuple(w for w in REFRESH_WIDTHS if w < num_feat)
+
+
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
             batched: bool = False) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters: the
     likelihood columns of the features some sequence uses (:func:`log_lik_columns`), or of
-    all L when ``batched`` (under vmap every branch of the choice of width would run)."""
+    all L (:func:`_refresh_widths`)."""
     ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
-                           () if batched else REFRESH_WIDTHS)
+                           _refresh_widths(state.features.shape[1], batched))
     return state._replace(log_lik=ll_t, log_marginal=marginal(
         state.features, state.transition_weights, ll_t))
 
@@ -821,7 +827,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     info = empty_info(dtype, 3 if has_offsets else 2)
 
     if "features" in moves:
-        if not batched:  # a batched sweep's cache holds every column (refresh)
+        if _refresh_widths(num_feat, batched):
             # The cache lacks the unused features' columns (log_lik_columns): step 1 gets
             # those it will score (two or so per sweep).
             extra = unused_features_scored(k_feat, f, omega, config.feature_mh_below, dtype)
