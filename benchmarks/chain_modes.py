@@ -27,12 +27,31 @@ split-merge moves hold z fixed outside the moved states, and so they do not conn
 (By hand, relabelling only chain 0's phone and console states in sequences 1 and 3 scores
 63 nats below chain 0, for the same reason.)
 
+Tried on the same fit (seed 0, default scale, 2026-12-21; R-hat of num_active_states /
+obs_log_lik; chains' mean collapsed log posterior over their last 10 draws,
+``BPHMMResult.chain_log_posterior``):
+
+| change (``--set`` / ``--num-warmup``) | R-hat | chains' log posterior |
+|---|---|---|
+| none (the pipeline's fit) | 1.26 / 1.64 | 20967, 21161, 21012, 20964 |
+| ``anneal_sweeps=150 anneal_from=0.01`` | 2.02 / 1.71 | 20917, 21053, 21084, 21149 |
+| ``sequence_effects=0.5`` (another model) | 1.89 / 2.19 | 20192, 20112, 20283, 20063 |
+| ``--num-warmup 1200`` (4x the warmup) | 1.23 / 1.50 | 21035, 21228, 21039, 21093 |
+| ``num_split_merge=8 num_swaps=16`` (4x the tries) | 1.37 / 2.00 | 21242, 21082, 21169, 21035 |
+
+(The annealed warmup tempers the first 150 of the 300 warmup sweeps.)
+Every chain is still climbing (the best chain gains ~70 nats from 300 to 1200 warmup sweeps),
+and the chains' states (printed per sequence below) differ in the transient states of the
+travel blocks and in which driver's console or phone shares a state with another behaviour.
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
+[--num-warmup N] [--set FIELD=VALUE ...]   (FIELD: any BPHMMConfig field)
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 
 import jax
 import jax.numpy as jnp
@@ -59,6 +78,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scale", default="default")
+    parser.add_argument("--num-warmup", type=int, default=None)
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a BPHMMConfig field of the fit (Python literal), repeatable")
     args = parser.parse_args(argv)
 
     from experiments import pipeline
@@ -66,6 +88,15 @@ def main(argv=None):
     from models.recordings import standardise
 
     s = pipeline.scale_settings(args.scale)
+    if args.num_warmup is not None:
+        s["num_warmup"] = args.num_warmup
+    sampler = {}
+    for item in args.set:
+        field, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--set expects FIELD=VALUE, got {item!r}")
+        sampler[field] = ast.literal_eval(value)
+    s["sampler"] = sampler
     config = driving.TestbedConfig()
     k_demo, k_fit = jax.random.split(jax.random.PRNGKey(args.seed), 8)[:2]
     demos = driving.demonstrations(k_demo, config, s["num_sequences"], s["num_frames"])
@@ -76,6 +107,8 @@ def main(argv=None):
     mask = np.asarray(fit.mask)
     truth = np.asarray(demos.behaviour)[:, ::block][:, :mask.shape[1]]
     print("diagnostics:", fit.diagnostics["rhat"])
+    print("chains' mean collapsed log posterior (last 10 draws):",
+          np.round(fit.chain_log_posterior().mean(1), 1))
 
     fam = sw.EmissionFamily(bp_config)
     data = sw.make_data(fam, jnp.asarray(fit.data), jnp.asarray(mask))

@@ -266,8 +266,10 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     block kept), and the point segmentation of the blocks is expanded back to frames
     (`models.recordings.expand_blocks`; block_frames = 1 fits the frames themselves). `fit`
     therefore lives on blocks (its `segmentation`, `mask` and draws are `[N, ceil(T / B)]`);
-    everything returned besides it is in frames. Returns (fit, bp_config, segmentation
-    `[N, T]`, num_ids, mean dwell per id in frames, persistent state ids): a POMDP state must
+    everything returned besides it is in frames. `s["sampler"]` (optional): other
+    `BPHMMConfig` fields of the fit (benchmarks/chain_modes.py's experiments). Returns (fit,
+    bp_config, segmentation `[N, T]`, num_ids, mean dwell per id in frames, persistent state
+    ids): a POMDP state must
     persist across decisions, so learned states whose runs are shorter than one decision epoch
     (`epoch_frames` frames) on average (transition poses between behaviours) are left out of
     S_D; their frames are decoded into the persistent states.
@@ -284,6 +286,7 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
                             ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
                             prior_coef_from="data",
                             sequence_effects=s.get("sequence_effects"))
+    bp_config = bp_config.replace(**s.get("sampler", {}))  # other BPHMMConfig fields, if any
     y_fit, mask_fit = block_average(y, mask, block)
     y_fit = np.where(mask_fit[..., None], y_fit, 0.0).astype(y_fit.dtype)
     fit = fit_bphmm(key, y_fit, mask_fit, bp_config, s["num_warmup"], s["num_samples"],

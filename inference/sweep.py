@@ -33,6 +33,10 @@ concentration c the same way, :func:`update_concentration`), drawn given z in st
 birth proposes the sequence's own parameters (Gaussian: the mean ``mean_k + offset_ik``, whose
 law is the NIW with kappa ``kappa c / (kappa + c)``; VAR: the intercept plus ``offset_ik``).
 
+An annealed warmup (``config.anneal_sweeps``) passes the family tempered
+(:meth:`EmissionFamily.with_temperature`): every move then targets the posterior with each
+frame's likelihood raised to the power beta, exactly (:class:`TemperedFamily`).
+
 Steps 4 and 5 read no transition weight, emission parameter or feature weight, so the draws of
 step 6, which replace all of them, complete them into exact Gibbs steps (the "trimming"
 argument of van Dyk and Park). Step 6 is always on: it is what makes the chain a sampler of
@@ -166,6 +170,13 @@ class EmissionFamily:
         bound.concentration = concentration
         return bound
 
+    def with_temperature(self, beta) -> EmissionFamily:
+        """This family with every frame's likelihood raised to the power ``beta`` (annealed
+        warmup, :func:`anneal_temperature`): every move then targets the tempered posterior."""
+        bound = copy.copy(self)
+        bound.family = TemperedFamily(self.family, beta)
+        return bound
+
     def __getattr__(self, name):
         if name == "family":  # not set yet (e.g. while unpickling): no recursion
             raise AttributeError(name)
@@ -209,6 +220,49 @@ class EmissionFamily:
         params = self.family.sample(key, self.family.posterior(prior, stats))
         return OffsetParams(params, self.family.offset_draw(key_offsets, params, seq, c),
                             jnp.asarray(c, params.cov.dtype))
+
+
+class TemperedFamily:
+    """An emission family whose frame likelihoods are raised to the power ``beta``.
+
+    Each frame's ``p(y_t | theta)^beta`` is, as a function of theta, the likelihood of
+    ``beta`` frames with the same statistics: the conjugate algebra holds for any real count.
+    So scaling the frame log-likelihoods and every sufficient statistic (counts included) by
+    beta gives every move the tempered target exactly: conjugate draws, collapsed marginals,
+    the offsets integrated out, forward passes. Everything else is the family's own."""
+
+    def __init__(self, family, beta):
+        self._family, self.beta = family, beta
+
+    def __getattr__(self, name):
+        if name == "_family":  # not set yet (e.g. while unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self._family, name)
+
+    def _scaled(self, stats):
+        return jax.tree.map(lambda a: self.beta * a, stats)
+
+    def log_likelihood(self, *args, **kwargs):
+        return self.beta * self._family.log_likelihood(*args, **kwargs)
+
+    def offset_log_likelihood(self, *args, **kwargs):
+        return self.beta * self._family.offset_log_likelihood(*args, **kwargs)
+
+    def stats(self, *args, **kwargs):
+        return self._scaled(self._family.stats(*args, **kwargs))
+
+    def sequence_stats(self, *args, **kwargs):
+        return self._scaled(self._family.sequence_stats(*args, **kwargs))
+
+
+def anneal_temperature(sweep_number, config: BPHMMConfig, dtype):
+    """The inverse temperature of sweep ``sweep_number`` (1-based; 0: the start state):
+    ``anneal_from ** (1 - s / anneal_sweeps)`` for the first ``config.anneal_sweeps`` sweeps,
+    then exactly 1."""
+    s = jnp.asarray(sweep_number)
+    frac = s.astype(dtype) / max(config.anneal_sweeps, 1)
+    beta = jnp.asarray(config.anneal_from, dtype) ** (1 - frac)
+    return jnp.where((s == 0) | (s >= config.anneal_sweeps), jnp.ones((), dtype), beta)
 
 
 # The likelihood cache [T, N, L] holds the columns of the features that some sequence uses:

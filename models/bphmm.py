@@ -159,6 +159,13 @@ class BPHMMConfig:
         the split proposal's first plug-in emissions are fitted to.
       num_hyper_steps: MH steps per sweep on each of stickiness and transition concentration.
       hyper_step_size: random-walk step (log scale) of those MH steps.
+      anneal_sweeps: the first this many sweeps (warmup only: ``fit_bphmm`` refuses more
+        than ``num_warmup``) target the tempered posterior, every frame's likelihood raised
+        to the power beta, which rises geometrically from ``anneal_from`` to 1
+        (``inference.sweep.anneal_temperature``), so that the moves can cross between modes
+        that the full likelihood keeps apart (on the driver testbed it did not help: the
+        README's sampler section). 0 (default): no annealing.
+      anneal_from: beta of the first annealed sweep's schedule, in (0, 1].
     """
 
     num_features: int = 20
@@ -197,6 +204,8 @@ class BPHMMConfig:
     split_merge_anchor_window: int = 5
     num_hyper_steps: int = 10
     hyper_step_size: float = 0.5
+    anneal_sweeps: int = 0
+    anneal_from: float = 0.01
 
     def __post_init__(self):
         def fail(name, msg):
@@ -205,13 +214,15 @@ class BPHMMConfig:
         for name in ("num_features", "ar_order", "birth_window", "split_merge_launch_iters"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 1)
         for name in ("num_birth_proposals", "num_split_merge", "num_hyper_steps",
-                     "split_merge_anchor_window"):
+                     "split_merge_anchor_window", "anneal_sweeps"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 0)
         if not isinstance(self.moves, tuple) or not set(self.moves) <= set(MOVES):
             fail("moves", f"must be a tuple of moves from {MOVES}")
         if not (isinstance(self.birth_prior_weight, (int, float))
                 and 0.0 < self.birth_prior_weight < 1.0):
             fail("birth_prior_weight", "must be a number in (0, 1)")
+        if not (isinstance(self.anneal_from, (int, float)) and 0.0 < self.anneal_from <= 1.0):
+            fail("anneal_from", "must be a number in (0, 1]")
         if not (isinstance(self.feature_mh_below, (int, float))
                 and 0.0 <= self.feature_mh_below <= 1.0):
             fail("feature_mh_below", "must be a number in [0, 1]")

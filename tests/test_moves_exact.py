@@ -107,6 +107,60 @@ def log_ml_offsets(ys, seq_ids, prior, concentration):
             - (a + n / 2) * math.log(b + quad / 2))
 
 
+def log_ml_tempered(ys, xs, seq_ids, prior, concentration, beta):
+    """log of the integral of prior x prod_j N(y_j; b x_j + offset_(seq j), sigma2)^beta over
+    (b, sigma2) and, when ``concentration`` is not None, every sequence's offset: the
+    emission part of the tempered target (annealed warmup).
+
+    Each tempered factor is (2 pi sigma2)^((1 - beta) / 2) beta^(-1/2) N(y_j; ., sigma2 /
+    beta), so given sigma2 the frames are jointly normal with covariance sigma2 (I / beta +
+    x x^T / c + [same sequence] / concentration), and the inverse-gamma integral is closed
+    (checked against quadrature over sigma2 in :func:`test_tempered_reference_matches_quadrature`).
+    """
+    loc, c, dof, scale = prior
+    ys, xs = np.asarray(ys, float), np.asarray(xs, float)
+    n = ys.size
+    if n == 0:
+        return 0.0
+    shape = np.eye(n) / beta + np.outer(xs, xs) / c
+    if concentration is not None:
+        seq_ids = np.asarray(seq_ids)
+        shape = shape + (seq_ids[:, None] == seq_ids[None, :]) / concentration
+    r = ys - loc * xs
+    quad = r @ np.linalg.solve(shape, r)
+    a, b, m = dof / 2.0, scale / 2.0, beta * n / 2.0
+    return (special.gammaln(a + m) - special.gammaln(a) - m * math.log(2 * math.pi)
+            - 0.5 * np.linalg.slogdet(shape)[1] - 0.5 * n * math.log(beta)
+            + a * math.log(b) - (a + m) * math.log(b + quad / 2))
+
+
+def test_tempered_reference_matches_quadrature():
+    """:func:`log_ml_tempered` against 1-D quadrature over log sigma2 of the prior times the
+    tempered likelihood given sigma2 (itself Gaussian in the mean and offsets), and at
+    beta = 1 against the chain rule and the offsets' multivariate Student-t."""
+    prior = (0.3, 0.7, 4.0, 1.5)
+    ys, xs, ids = np.array([0.4, -1.1, 0.9, 0.2]), np.array([0.5, -1.2, 2.0, 1.0]), [0, 0, 1, 1]
+    log_s2 = np.linspace(-15.0, 15.0, 20001)
+    s2 = np.exp(log_s2)
+    for conc, beta in ((None, 0.3), (0.6, 0.3), (0.6, 1.0)):
+        loc, c, dof, scale = prior
+        shape = np.eye(4) / beta + np.outer(xs, xs) / c
+        if conc is not None:
+            shape = shape + (np.equal.outer(ids, ids)) / conc
+        r = ys - loc * xs  # N(ys; loc xs, s2 shape) at every s2 of the grid
+        log_f = -0.5 * (4 * np.log(2 * np.pi * s2) + np.linalg.slogdet(shape)[1]
+                        + r @ np.linalg.solve(shape, r) / s2)
+        log_f += (stats.invgamma.logpdf(s2, dof / 2, scale=scale / 2) + log_s2
+                  + 4 * ((1 - beta) / 2 * np.log(2 * np.pi * s2) - 0.5 * math.log(beta)))
+        value = integrate.simpson(np.exp(log_f), x=log_s2)
+        np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, conc, beta),
+                                   math.log(value), rtol=1e-7)
+    np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, None, 1.0),
+                               log_ml_chain(ys, xs, prior), rtol=1e-10)
+    np.testing.assert_allclose(log_ml_tempered(ys, np.ones(4), ids, prior, 0.6, 1.0),
+                               log_ml_offsets(ys, ids, prior, 0.6), rtol=1e-10)
+
+
 def niw_posterior_1d(ys, prior):
     """Conjugate posterior (loc, kappa, dof, scale) of the Gaussian family given frames ys."""
     loc, kappa, dof, scale = prior
@@ -235,9 +289,10 @@ def enumerate_states(num_seq, num_frames, num_feat):
     return np.array(fs), np.array(zs, np.int32)
 
 
-def collapsed_log_target(f, z, y, mask, config, hyper):
+def collapsed_log_target(f, z, y, mask, config, hyper, beta=None):
     """log p(y, F, z | hyperparameters) by brute force (D = 1): normalised, i.e.
-    log p(F, z | y, hyperparameters) up to log p(y | hyperparameters)."""
+    log p(F, z | y, hyperparameters) up to log p(y | hyperparameters); ``beta``: the tempered
+    target, every frame's likelihood to the power beta (:func:`log_ml_tempered`)."""
     num_seq, num_feat = f.shape
     gamma, kappa, mass = hyper["gamma"], hyper["kappa"], hyper["ibp_mass"]
     lp = sum(beta_bernoulli_log(m, num_seq, mass / num_feat) for m in f.sum(0))
@@ -253,7 +308,10 @@ def collapsed_log_target(f, z, y, mask, config, hyper):
     prior = reference_prior(config)
     for k in range(num_feat):
         sel = usable & (z == k)
-        if config.sequence_effects is None:
+        if beta is not None:
+            lp += log_ml_tempered(y[sel], x[sel], np.nonzero(sel)[0], prior,
+                                  config.sequence_effects, beta)
+        elif config.sequence_effects is None:
             lp += log_ml_chain(y[sel], x[sel], prior)
         else:  # the frames' sequences, in the order y[sel] lists them
             lp += log_ml_offsets(y[sel], np.nonzero(sel)[0], prior, config.sequence_effects)
@@ -279,6 +337,29 @@ def test_collapsed_log_posterior_matches_brute_force(x64, emission):
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
 
 
+@pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
+def test_tempered_collapsed_log_posterior_matches_brute_force(x64, emission):
+    # The annealed warmup's family (every statistic scaled by beta) gives the tempered
+    # target at every (F, z): the conjugate algebra at a real-valued count.
+    y, mask, config, hyper = sm_problem(emission)
+    fs, zs = enumerate_states(*y.shape, config.num_features)
+    beta = 0.37
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
+    prior = fam.prior(data, config.num_features)
+    hot = fam.with_temperature(jnp.asarray(beta))
+    h = [jnp.asarray(hyper[k], jnp.float64) for k in ("gamma", "kappa", "ibp_mass")]
+    ours = np.asarray(jax.jit(jax.vmap(
+        lambda f, z: sum(sw.collapsed_log_posterior(f, z, data, hot, prior, *h))))(
+        jnp.asarray(fs), jnp.asarray(zs)))
+    ref = np.array([collapsed_log_target(f, z, y, mask, config, hyper, beta)
+                    for f, z in zip(fs, zs)])
+    untempered = np.array([collapsed_log_target(f, z, y, mask, config, hyper)
+                           for f, z in zip(fs, zs)])
+    assert np.max(np.abs(ref - untempered)) > 1.0  # tempering changes the target
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-8)
+
+
 def state_codes(f, z, num_feat):
     """One integer per (F, z) state: F's bits, then z in base L."""
     f = np.asarray(f).reshape(len(f), -1).astype(np.int64)
@@ -295,15 +376,16 @@ def lookup(codes, table):
     return idx
 
 
-def split_merge_exact(emission, num_draws, seed, move=None):
+def split_merge_exact(emission, num_draws, seed, move=None, beta=None):
     """Exact draws of p(F, z | y) moved once by split_merge_once; returns the p-values
-    (full state histogram, coarse summary) and the acceptance counts."""
+    (full state histogram, coarse summary) and the acceptance counts (``beta``: of the
+    tempered target, with the family tempered likewise)."""
     move = move or sm.split_merge_once
     y, mask, config, hyper = sm_problem(emission)
     num_seq, num_frames = y.shape
     num_feat = config.num_features
     fs, zs = enumerate_states(num_seq, num_frames, num_feat)
-    log_p = np.array([collapsed_log_target(f, z, y, mask, config, hyper)
+    log_p = np.array([collapsed_log_target(f, z, y, mask, config, hyper, beta)
                       for f, z in zip(fs, zs)])
     probs = np.exp(log_p - special.logsumexp(log_p))
     codes = state_codes(fs, zs, num_feat)
@@ -315,6 +397,8 @@ def split_merge_exact(emission, num_draws, seed, move=None):
     fam = sw.EmissionFamily(config)
     data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
     prior1 = one_state_prior(fam, data)
+    if beta is not None:
+        fam = fam.with_temperature(jnp.asarray(beta))
     h = {k: jnp.asarray(v, jnp.float64) for k, v in hyper.items()}
 
     def stats_of(z):
@@ -401,6 +485,20 @@ def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     assert p_full > P_FLOOR, (p_full, rates)
     assert p_summary > P_FLOOR, (p_summary, rates)
     assert abs(z_flow) < 4.0, (z_flow, rates)  # |N(0, 1)| > 4: probability 6e-5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("emission", ["ar", "gaussian_offsets"])
+def test_split_merge_leaves_tempered_posterior_invariant(x64, emission):
+    """The move with the annealed warmup's family (beta = 0.4) leaves the tempered target
+    invariant: its proposals and target see the same tempered statistics."""
+    num_draws = 100_000
+    p_full, p_summary, z_flow, rates = split_merge_exact(emission, num_draws, seed=1, beta=0.4)
+    assert rates["split_accepts"] > 0.02 * num_draws, rates
+    assert rates["merge_accepts"] > 0.02 * num_draws, rates
+    assert p_full > P_FLOOR, (p_full, rates)
+    assert p_summary > P_FLOOR, (p_summary, rates)
+    assert abs(z_flow) < 4.0, (z_flow, rates)
 
 
 # ---------------------------------------------------------------------------------------------
