@@ -136,8 +136,9 @@ def log_ml_tempered(ys, xs, seq_ids, prior, concentration, beta):
 
 def test_tempered_reference_matches_quadrature():
     """:func:`log_ml_tempered` against 1-D quadrature over log sigma2 of the prior times the
-    tempered likelihood given sigma2 (itself Gaussian in the mean and offsets), and at
-    beta = 1 against the chain rule and the offsets' multivariate Student-t."""
+    tempered likelihood given sigma2 (itself Gaussian in the mean and offsets), without
+    offsets against 2-D quadrature of the tempered factors, and at beta = 1 against the chain
+    rule and the offsets' multivariate Student-t."""
     prior = (0.3, 0.7, 4.0, 1.5)
     ys, xs, ids = np.array([0.4, -1.1, 0.9, 0.2]), np.array([0.5, -1.2, 2.0, 1.0]), [0, 0, 1, 1]
     log_s2 = np.linspace(-15.0, 15.0, 20001)
@@ -155,6 +156,19 @@ def test_tempered_reference_matches_quadrature():
         value = integrate.simpson(np.exp(log_f), x=log_s2)
         np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, conc, beta),
                                    math.log(value), rtol=1e-7)
+    # Without offsets, also by 2-D quadrature over (b, log sigma2) of the tempered factors
+    # themselves, as test_reference_marginal_matches_quadrature does at beta = 1.
+    b = np.linspace(-30.0, 30.0, 3001)[:, None]  # the tempered factors' tails are wider
+    s2 = np.exp(np.linspace(-12.0, 16.0, 3001))[None, :]
+    loc, c, dof, scale = prior
+    log_f = (stats.invgamma.logpdf(s2, dof / 2, scale=scale / 2) + np.log(s2)
+             + stats.norm.logpdf(b, loc, np.sqrt(s2 / c)))
+    for y, x in zip(ys, xs):
+        log_f = log_f + 0.3 * stats.norm.logpdf(y, b * x, np.sqrt(s2))
+    value = integrate.simpson(integrate.simpson(np.exp(log_f), x=np.log(s2[0]), axis=1),
+                              x=b[:, 0])
+    np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, None, 0.3), math.log(value),
+                               rtol=1e-7)
     np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, None, 1.0),
                                log_ml_chain(ys, xs, prior), rtol=1e-10)
     np.testing.assert_allclose(log_ml_tempered(ys, np.ones(4), ids, prior, 0.6, 1.0),
