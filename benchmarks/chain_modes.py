@@ -39,7 +39,9 @@ obs_log_lik; chains' mean collapsed log posterior over their last 10 draws,
 | ``--num-warmup 1200`` (4x the warmup) | 1.23 / 1.50 | 21035, 21228, 21039, 21093 |
 | ``num_split_merge=8 num_swaps=16`` (4x the tries) | 1.37 / 2.00 | 21242, 21082, 21169, 21035 |
 
-(The annealed warmup tempers the first 150 of the 300 warmup sweeps.)
+(The annealed warmup tempers the first 150 of the 300 warmup sweeps.) At ``--seed 1``: 3.09 /
+1.46 (20083, 20114, 20101, 20058) without annealing, and with it 1.51 for obs_log_lik (20104,
+20099, 20077, 20048), each chain's number of active states constant but not the same.
 Every chain is still climbing (the best chain gains ~70 nats from 300 to 1200 warmup sweeps),
 and the chains' states (printed per sequence below) differ in the transient states of the
 travel blocks and in which driver's console or phone shares a state with another behaviour.

@@ -269,10 +269,10 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     everything returned besides it is in frames. `s["sampler"]` (optional): other
     `BPHMMConfig` fields of the fit (benchmarks/chain_modes.py's experiments). Returns (fit,
     bp_config, segmentation `[N, T]`, num_ids, mean dwell per id in frames, persistent state
-    ids): a POMDP state must
-    persist across decisions, so learned states whose runs are shorter than one decision epoch
-    (`epoch_frames` frames) on average (transition poses between behaviours) are left out of
-    S_D; their frames are decoded into the persistent states.
+    ids): a POMDP state must persist across decisions, so learned states whose runs are
+    shorter than one decision epoch (`epoch_frames` frames) on average (transition poses
+    between behaviours) are left out of S_D; their frames are decoded into the persistent
+    states.
     """
     from inference.gibbs import fit_bphmm
     from inference.segmentation import mean_dwell
