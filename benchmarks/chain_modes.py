@@ -38,13 +38,16 @@ obs_log_lik; chains' mean collapsed log posterior over their last 10 draws,
 | ``sequence_effects=0.5`` (another model) | 1.89 / 2.19 | 20192, 20112, 20283, 20063 |
 | ``--num-warmup 1200`` (4x the warmup) | 1.23 / 1.50 | 21035, 21228, 21039, 21093 |
 | ``num_split_merge=8 num_swaps=16`` (4x the tries) | 1.37 / 2.00 | 21242, 21082, 21169, 21035 |
+| both (4x the warmup and the tries) | 1.77 / 2.41 | 21242, 21069, 21214, 21042 |
 
 (The annealed warmup tempers the first 150 of the 300 warmup sweeps.) At ``--seed 1``: 3.09 /
 1.46 (20083, 20114, 20101, 20058) without annealing, and with it 1.51 for obs_log_lik (20104,
 20099, 20077, 20048), each chain's number of active states constant but not the same.
-Every chain is still climbing (the best chain gains ~70 nats from 300 to 1200 warmup sweeps),
-and the chains' states (printed per sequence below) differ in the transient states of the
-travel blocks and in which driver's console or phone shares a state with another behaviour.
+A longer warmup or more tries raise every chain (by ~70 nats at 1200 warmup sweeps), but with
+4x the tries the chains settle within 600 sweeps and stay 200 nats apart to 1500: they are
+held in different modes, whose states (printed per sequence below) differ in the transient
+states of the travel blocks and in which driver's console or phone shares a state with
+another behaviour.
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...]   (FIELD: any BPHMMConfig field)
