@@ -8,7 +8,8 @@ tests/test_gibbs_conditionals.py). The targets are recomputed here independently
 under test, in numpy / scipy, from the model of models/bphmm.py:
 
 * emission marginal likelihoods by the chain rule of Student-t predictives (not the closed
-  form the sampler uses), itself checked against 2-D quadrature;
+  form the sampler uses), itself checked against 2-D quadrature; those of the tempered target
+  (annealed warmup) by a closed form checked against quadrature;
 * the Dirichlet-multinomial of each transition row by the Polya urn;
 * the Beta-Bernoulli feature marginal by ``scipy.special.betaln``.
 
@@ -107,6 +108,22 @@ def log_ml_offsets(ys, seq_ids, prior, concentration):
             - (a + n / 2) * math.log(b + quad / 2))
 
 
+def quadrature_log_ml(ys, xs, prior, beta=1.0, b_max=10.0, log_s2_range=(-12.0, 12.0),
+                      num=2001):
+    """log of the integral over (b, sigma2) of the prior times prod_j N(y_j; b x_j, sigma2)^beta,
+    by Simpson's rule on a ``num`` x ``num`` grid in (b, log sigma2)."""
+    b = np.linspace(-b_max, b_max, num)[:, None]
+    log_s2 = np.linspace(*log_s2_range, num)[None, :]
+    s2 = np.exp(log_s2)
+    loc, c, dof, scale = prior
+    log_f = (stats.invgamma.logpdf(s2, dof / 2, scale=scale / 2) + log_s2
+             + stats.norm.logpdf(b, loc, np.sqrt(s2 / c)))
+    for y, x in zip(ys, xs):
+        log_f = log_f + beta * stats.norm.logpdf(y, b * x, np.sqrt(s2))
+    return math.log(integrate.simpson(integrate.simpson(np.exp(log_f), x=log_s2[0], axis=1),
+                                      x=b[:, 0]))
+
+
 def log_ml_tempered(ys, xs, seq_ids, prior, concentration, beta):
     """log of the integral of prior x prod_j N(y_j; b x_j + offset_(seq j), sigma2)^beta over
     (b, sigma2) and, when ``concentration`` is not None, every sequence's offset: the
@@ -156,19 +173,12 @@ def test_tempered_reference_matches_quadrature():
         value = integrate.simpson(np.exp(log_f), x=log_s2)
         np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, conc, beta),
                                    math.log(value), rtol=1e-7)
-    # Without offsets, also by 2-D quadrature over (b, log sigma2) of the tempered factors
-    # themselves, as test_reference_marginal_matches_quadrature does at beta = 1.
-    b = np.linspace(-30.0, 30.0, 3001)[:, None]  # the tempered factors' tails are wider
-    s2 = np.exp(np.linspace(-12.0, 16.0, 3001))[None, :]
-    loc, c, dof, scale = prior
-    log_f = (stats.invgamma.logpdf(s2, dof / 2, scale=scale / 2) + np.log(s2)
-             + stats.norm.logpdf(b, loc, np.sqrt(s2 / c)))
-    for y, x in zip(ys, xs):
-        log_f = log_f + 0.3 * stats.norm.logpdf(y, b * x, np.sqrt(s2))
-    value = integrate.simpson(integrate.simpson(np.exp(log_f), x=np.log(s2[0]), axis=1),
-                              x=b[:, 0])
-    np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, None, 0.3), math.log(value),
-                               rtol=1e-7)
+    # Without offsets, also by 2-D quadrature of the tempered factors themselves (on a wider
+    # grid: their tails are wider).
+    np.testing.assert_allclose(
+        log_ml_tempered(ys, xs, ids, prior, None, 0.3),
+        quadrature_log_ml(ys, xs, prior, 0.3, b_max=30.0, log_s2_range=(-12.0, 16.0), num=3001),
+        rtol=1e-7)
     np.testing.assert_allclose(log_ml_tempered(ys, xs, ids, prior, None, 1.0),
                                log_ml_chain(ys, xs, prior), rtol=1e-10)
     np.testing.assert_allclose(log_ml_tempered(ys, np.ones(4), ids, prior, 0.6, 1.0),
@@ -193,18 +203,9 @@ def test_reference_marginal_matches_quadrature():
     (Simpson's rule on a fine grid in (b, log sigma2))."""
     prior = (0.3, 0.7, 4.0, 1.5)
     ys = np.array([0.4, -1.1, 0.9])
-    b = np.linspace(-10.0, 10.0, 2001)[:, None]
-    log_s2 = np.linspace(-12.0, 12.0, 2001)[None, :]
-    s2 = np.exp(log_s2)
     for xs in (np.ones(3), np.array([0.5, -1.2, 2.0])):  # Gaussian, then regression (VAR)
-        loc, c, dof, scale = prior
-        log_f = (stats.invgamma.logpdf(s2, dof / 2, scale=scale / 2) + log_s2
-                 + stats.norm.logpdf(b, loc, np.sqrt(s2 / c)))
-        for y, x in zip(ys, xs):
-            log_f = log_f + stats.norm.logpdf(y, b * x, np.sqrt(s2))
-        value = integrate.simpson(integrate.simpson(np.exp(log_f), x=log_s2[0], axis=1),
-                                  x=b[:, 0])
-        np.testing.assert_allclose(log_ml_chain(ys, xs, prior), math.log(value), rtol=1e-7)
+        np.testing.assert_allclose(log_ml_chain(ys, xs, prior), quadrature_log_ml(ys, xs, prior),
+                                   rtol=1e-7)
     # The NIW posterior agrees with the chain rule's sequential update (x = 1).
     post = niw_posterior_1d(ys, prior)
     extra = 0.25
