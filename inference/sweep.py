@@ -285,11 +285,17 @@ def _take_features(emission, index):
     return jax.tree.map(lambda a: a[index], emission)
 
 
-def log_lik_columns(fam, emission, wanted, data, widths=REFRESH_WIDTHS):
+def _widths_below(widths, num_feat):
+    """The gathered widths that save work at L = num_feat (empty: compute all L)."""
+    return tuple(w for w in widths if w < num_feat)
+
+
+def log_lik_columns(fam, emission, wanted, data, widths):
     """``[T, N, L]`` frame log-likelihoods of the ``wanted`` [L] features (time-major, the
-    sweep's cache); the columns of other features are NaN, or computed when all L are."""
+    sweep's cache) gathered into the smallest of ``widths`` slots that holds them; the columns
+    of other features are NaN, or computed when all L are."""
     num_feat = wanted.shape[0]
-    widths = [w for w in widths if w < num_feat]
+    widths = _widths_below(widths, num_feat)
 
     def every():
         return jnp.swapaxes(fam.state_log_likelihood(emission, data.y, data.mask), 0, 1)
@@ -846,7 +852,7 @@ def ibp_mass_posterior(omega, prior):
 def _refresh_widths(num_feat, batched):
     """The widths of REFRESH_WIDTHS that apply (none: the cache holds every column); none
     when ``batched``, since under vmap every branch of the choice of width would run."""
-    return () if batched else tuple(w for w in REFRESH_WIDTHS if w < num_feat)
+    return () if batched else _widths_below(REFRESH_WIDTHS, num_feat)
 
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
