@@ -12,6 +12,16 @@ _JAX_CACHE = tempfile.mkdtemp(prefix="jax-test-cache-")
 atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# The suite's programs are compiled far more often than they run long (tiny problems), so the
+# tests compile without LLVM's optimisation passes: the default tier took 761 s instead of
+# 1030 s on 2 cores (total test time 1380 s against 1865 s), a few long-running tests a few
+# percent longer. XLA:CPU does not reassociate floating point at either level (no fast-math):
+# 12 whole sweeps and 12 split-merge runs in four configurations hash the same at both, so
+# the tests check the numbers users get; `make reproduce` and the benchmarks compile at the
+# default level. A level already in XLA_FLAGS wins.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

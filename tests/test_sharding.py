@@ -39,7 +39,8 @@ def same_chains(a, b):
 
 
 def _run(code: str) -> None:
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "")
+               + " --xla_force_host_platform_device_count=4",
                PYTHONPATH=str(REPO))
     out = subprocess.run([sys.executable, "-W", "error", "-c",
                           textwrap.dedent(PRELUDE) + textwrap.dedent(code)],
