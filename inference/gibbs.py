@@ -306,7 +306,8 @@ class BPHMMGibbs(MCMCKernel):
             beta = sw.anneal_temperature(state.iteration + 1, self.config, dtype)
             fam = fam.with_temperature(beta)
             gs = lax.cond(beta != sw.anneal_temperature(state.iteration, self.config, dtype),
-                          lambda: sw.refresh(gs, data, fam, batched=batched), lambda: gs)
+                          lambda: sw.refresh(gs, data, fam, batched=batched,
+                                             compact=not batched), lambda: gs)
         gs, info = sw.sweep(key_sweep, gs, data, self.config, fam, batched=batched)
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
 
@@ -714,7 +715,10 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         collection loop is cached by a closure made per chain), once for vectorized chains;
         but under vmap every branch of the moves' conditionals runs, so a vectorized sweep
         is slower: measured 58 s against 71 s for 2 chains x 120 sweeps at 3 x 4000 frames
-        (compile-bound), and over 7x slower per chain at 4 chains x 4 x 14000 frames.
+        (compile-bound), and over 7x slower per chain at 4 chains x 4 x 14000 frames. (Its
+        forward passes run over all L, not also over the active features beside them:
+        2 chains at 4 x 4000 frames, L = 20, 0.27 s a sweep instead of 0.36 s (Gaussian),
+        0.33 s instead of 0.49 s (VAR(1)), the same chains.)
         "sharded": chains split over the devices with `jax.shard_map` (one or more chains
         per device, each running the un-batched sweep; num_chains a multiple of the number
         of devices). The same chains as "sequential" for the same key (states identical,

@@ -508,7 +508,8 @@ def unused_features_scored(key, f, omega, mh_below, dtype):
     return proposed & ~jnp.any(f, axis=0)
 
 
-def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
+def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
+                    compact=True):
     """Step 1: each ``f_ik`` given everything else, ``z`` summed out, sequentially over k and
     vectorised over sequences (given omega_k the sequences' entries are independent); returns
     (f, cur, flips).
@@ -521,7 +522,7 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
     which step 1 does not change. The MH kernel's forward pass runs only when some sequence
     proposes a change (``lax.cond``): for the features no sequence uses omega_k is of order
     ``ibp_mass / (L N)``, so it is skipped almost always. ``skip=False`` computes it every
-    time (the reference path of the tests: same draws).
+    time (the reference path of the tests: same draws). ``compact`` as in :func:`marginal`.
     """
     num_feat = f.shape[1]
     prior_logit = jnp.log(omega) - jnp.log1p(-omega)
@@ -535,10 +536,10 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True):
         change = proposed != fk
         f_prop = f.at[:, k].set(proposed)
         if skip:
-            flip = lax.cond(gibbs | jnp.any(change), lambda: marginal(f_prop, eta, ll_t),
-                            lambda: cur)
+            flip = lax.cond(gibbs | jnp.any(change),
+                            lambda: marginal(f_prop, eta, ll_t, compact=compact), lambda: cur)
         else:
-            flip = marginal(f_prop, eta, ll_t)
+            flip = marginal(f_prop, eta, ll_t, compact=compact)
         on = jnp.where(fk, cur, flip)
         off = jnp.where(fk, flip, cur)
         # off = -inf when k is the last active feature: the all-off configuration is impossible.
@@ -572,7 +573,7 @@ def _window(key, i, data, max_width):
             & data.mask)
 
 
-def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
+def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, compact):
     """One birth or death proposal for sequence i (Fox et al. 2014, section 5), z summed out.
 
     The move acts on ``(f_ik, theta_k)`` for a feature k that no other sequence uses, with the
@@ -646,7 +647,7 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     col = fam.log_likelihood(theta_new, y_i, mask_i)[0, :, 0]
     ll_i_new = ll_i.at[:, k].set(jnp.where(birth, col, ll_i[:, k]))
     f_i_new = f[i].at[k].set(birth)
-    marg_new = marginal(f_i_new[None], eta[i][None], ll_i_new[:, None])[0]
+    marg_new = marginal(f_i_new[None], eta[i][None], ll_i_new[:, None], compact=compact)[0]
 
     log_a_over_n = jnp.log(ibp_mass / num_feat) - jnp.log(jnp.asarray(num_seq, dtype))
     log_birth = (log_a_over_n + log_prior - log_q + jnp.log(jnp.maximum(n_free, 1.0))
@@ -674,7 +675,8 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass):
     return (params, f, cur, ll_t), tries, accepts
 
 
-def birth_death(key, params, f, cur, eta, ll_t, data, prior1, fam, config, ibp_mass):
+def birth_death(key, params, f, cur, eta, ll_t, data, prior1, fam, config, ibp_mass, *,
+                compact=True):
     """Step 2: one birth-or-death proposal per sequence, in sequence order.
 
     Returns (params, f, cur, ll_t, tries [2], accepts [2]) with (birth, death) counts.
@@ -685,7 +687,7 @@ def birth_death(key, params, f, cur, eta, ll_t, data, prior1, fam, config, ibp_m
     def body(b, carry):
         state, tries, accepts = carry
         state, t, a = _birth_death_one(keys[b], b % num_seq, state, eta, data, prior1, fam,
-                                       config, ibp_mass)
+                                       config, ibp_mass, compact)
         return state, tries + t, accepts + a
 
     zero = jnp.zeros(2, jnp.int32)
@@ -856,14 +858,14 @@ def _refresh_widths(num_feat, batched):
 
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
-            batched: bool = False) -> GibbsState:
+            batched: bool = False, compact: bool = True) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters: the
     likelihood columns of the features some sequence uses (:func:`log_lik_columns`), or of
-    all L (:func:`_refresh_widths`)."""
+    all L (:func:`_refresh_widths`); ``compact`` as in :func:`marginal`."""
     ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
                            _refresh_widths(state.features.shape[1], batched))
     return state._replace(log_lik=ll_t, log_marginal=marginal(
-        state.features, state.transition_weights, ll_t))
+        state.features, state.transition_weights, ll_t, compact=compact))
 
 
 def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
@@ -871,7 +873,9 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     """One full sweep (see the module docstring); pure, jit-able, static shapes.
 
     batched: the sweep runs under vmap (vectorized chains), where both branches of a
-    ``lax.cond`` run: the likelihood cache then holds every column (:func:`refresh`)."""
+    ``lax.cond`` run: the likelihood cache then holds every column (:func:`refresh`), and
+    the forward passes and FFBS run over all L, since under vmap a pass over the active
+    features alone would run beside the all-L one rather than instead of it."""
     from inference import split_merge  # imports this module's collapsed densities
 
     moves = config.moves
@@ -895,15 +899,16 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
                 extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
                 lambda: ll_t)
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
-                                        config.feature_mh_below)
+                                        config.feature_mh_below, compact=not batched)
         info = info._replace(feature_flips=flips)
     prior1 = fam.prior(data, 1)
     if "births" in moves and config.num_birth_proposals > 0:
         params, f, cur, ll_t, tries, accepts = birth_death(
-            k_birth, params, f, cur, eta, ll_t, data, prior1, fam, config, mass)
+            k_birth, params, f, cur, eta, ll_t, data, prior1, fam, config, mass,
+            compact=not batched)
         info = info._replace(birth_tries=tries[0], death_tries=tries[1],
                              birth_accepts=accepts[0], death_accepts=accepts[1])
-    z = sample_states(k_z, f, eta, ll_t, data.usable)
+    z = sample_states(k_z, f, eta, ll_t, data.usable, compact=not batched)
     run_swaps = "swaps" in moves and config.swap_tries(f.shape[0]) > 0
     if run_swaps:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
         k_split, k_swap = jax.random.split(k_split)
@@ -946,7 +951,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
-    return refresh(new, data, fam, batched=batched), info
+    return refresh(new, data, fam, batched=batched, compact=not batched), info
 
 
 def validate_data(y, mask, config):
