@@ -17,7 +17,9 @@ from tests.problems import TINY, six_state_data, tiny_data
 
 REPO = Path(__file__).resolve().parent.parent
 
-@pytest.fixture(scope="module", params=["gaussian", "ar"])
+# The VAR(1) fit (about a minute) is in the slow tier; the default tier fits VAR emissions in
+# the Geweke, exact-stationarity and README checks.
+@pytest.fixture(scope="module", params=["gaussian", pytest.param("ar", marks=pytest.mark.slow)])
 def recovery(request):
     y, z = six_state_data(request.param)
     config = BPHMMConfig(num_features=12, emission=request.param, ar_bias=True)
@@ -224,6 +226,8 @@ def test_bad_run_sizes():
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY.replace(anneal_sweeps=3), 2, 1)
 
 
+@pytest.mark.slow  # ~35 s; annealing is off by default, its target is checked exactly in
+# tests/test_moves_exact.py (brute force and quadrature) in the default tier
 def test_annealed_warmup_tempers_then_returns_to_the_posterior():
     """With ``anneal_sweeps = 3`` the sweeps 1 and 2 run at beta = anneal_from^(2/3) and
     ^(1/3), and their caches are the tempered ones; sweep 3 and later run at beta = 1 with
