@@ -573,7 +573,7 @@ def _window(key, i, data, max_width):
             & data.mask)
 
 
-def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, compact):
+def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, compact=True):
     """One birth or death proposal for sequence i (Fox et al. 2014, section 5), z summed out.
 
     The move acts on ``(f_ik, theta_k)`` for a feature k that no other sequence uses, with the
