@@ -880,6 +880,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
 
     moves = config.moves
     num_feat = config.num_features
+    compact = not batched  # passes over the active features alone (see above)
     dtype = state.log_marginal.dtype
     (k_feat, k_birth, k_z, k_split, k_hyper, k_draws, k_theta) = jax.random.split(key, 7)
     f, cur, ll_t = state.features, state.log_marginal, state.log_lik
@@ -899,16 +900,15 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
                 extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
                 lambda: ll_t)
         f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
-                                        config.feature_mh_below, compact=not batched)
+                                        config.feature_mh_below, compact=compact)
         info = info._replace(feature_flips=flips)
     prior1 = fam.prior(data, 1)
     if "births" in moves and config.num_birth_proposals > 0:
         params, f, cur, ll_t, tries, accepts = birth_death(
-            k_birth, params, f, cur, eta, ll_t, data, prior1, fam, config, mass,
-            compact=not batched)
+            k_birth, params, f, cur, eta, ll_t, data, prior1, fam, config, mass, compact=compact)
         info = info._replace(birth_tries=tries[0], death_tries=tries[1],
                              birth_accepts=accepts[0], death_accepts=accepts[1])
-    z = sample_states(k_z, f, eta, ll_t, data.usable, compact=not batched)
+    z = sample_states(k_z, f, eta, ll_t, data.usable, compact=compact)
     run_swaps = "swaps" in moves and config.swap_tries(f.shape[0]) > 0
     if run_swaps:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
         k_split, k_swap = jax.random.split(k_split)
@@ -951,7 +951,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
-    return refresh(new, data, fam, batched=batched, compact=not batched), info
+    return refresh(new, data, fam, batched=batched, compact=compact), info
 
 
 def validate_data(y, mask, config):
