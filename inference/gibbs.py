@@ -132,8 +132,9 @@ class BPHMMGibbs(MCMCKernel):
             stickiness=self._hyper(values, "stickiness", dtype),
             log_lik=None, log_marginal=None)
         # Every likelihood column, so that a start state suits sequential and vectorized
-        # chains alike (a vectorized sweep reads all of them, sw.sweep).
-        return sw.refresh(gs, data, fam, batched=True)
+        # chains alike (a vectorized sweep reads all of them, sw.sweep); the forward marginal
+        # over the active features, as a sequential sweep computes it.
+        return sw.refresh(gs, data, fam, batched=True, compact=True)
 
     def _emission(self, values):
         params = self._family.params_cls(*[values[s] for s in self._param_sites])
@@ -306,8 +307,7 @@ class BPHMMGibbs(MCMCKernel):
             beta = sw.anneal_temperature(state.iteration + 1, self.config, dtype)
             fam = fam.with_temperature(beta)
             gs = lax.cond(beta != sw.anneal_temperature(state.iteration, self.config, dtype),
-                          lambda: sw.refresh(gs, data, fam, batched=batched,
-                                             compact=not batched), lambda: gs)
+                          lambda: sw.refresh(gs, data, fam, batched=batched), lambda: gs)
         gs, info = sw.sweep(key_sweep, gs, data, self.config, fam, batched=batched)
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
 

@@ -858,10 +858,13 @@ def _refresh_widths(num_feat, batched):
 
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
-            batched: bool = False, compact: bool = True) -> GibbsState:
+            batched: bool = False, compact: bool | None = None) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters: the
     likelihood columns of the features some sequence uses (:func:`log_lik_columns`), or of
-    all L (:func:`_refresh_widths`); ``compact`` as in :func:`marginal`."""
+    all L (:func:`_refresh_widths`); ``compact`` as in :func:`marginal`, by default
+    ``not batched`` (:func:`sweep`)."""
+    if compact is None:
+        compact = not batched
     ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
                            _refresh_widths(state.features.shape[1], batched))
     return state._replace(log_lik=ll_t, log_marginal=marginal(
@@ -951,7 +954,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
-    return refresh(new, data, fam, batched=batched, compact=compact), info
+    return refresh(new, data, fam, batched=batched), info
 
 
 def validate_data(y, mask, config):
