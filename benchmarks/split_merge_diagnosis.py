@@ -30,18 +30,36 @@ then, at its last draw:
 ``--chain C --of N`` runs chain C of an N-chain fit alone (numpyro gives chain c the key
 ``split(key, N)[c]``), e.g. to look at the one chain of a ``bphmm_blocks`` run that stuck.
 
+``--max-runs M`` fits with the split proposal's run allocation (``split_merge_max_runs``)
+and adds its log q as a third column. ``--state FILE`` keeps the last draw (npz): a second
+run with the same file skips the fit.
+
+Measured (exercise, seed 0, 2026-12-22). Without the run allocation: Hamming 0.353, 23
+states, 0 of 273 merges accepted; the best merges (+153 and +45 nats) had log q -389 to
+-26707. A fit with a first version that allocated whole runs only (Hamming 0.349, 23
+states): merging its states 11 and 16 (two bouts of exercise 8 in sequence 0, the second
+bout's last 16 frames in 16, so the two share a run) raises the target by +54.4 nats; its
+log q is -186 to -19488 under the frame-level allocations (log ratio -135 to -2174) and -inf
+under whole runs; allowing one cut per run gives -9.7 (log ratio +41). Refitted with
+``--max-runs 64`` (cuts allowed): Hamming 0.337, 23 states, 1 of 268 merges accepted; the
+best merges left lower the target (-0.3 to -26 nats: the model prefers those bouts apart),
+except one into the catch-all transition state (+15.4 nats, log q -79 or less: its 30-odd
+runs each cost about log 2).
+
 Usage: PYTHONPATH=. python benchmarks/split_merge_diagnosis.py
        [--data exercise|testbed|harder] [--seed 0] [--warmup 300] [--samples 200]
-       [--pairs 3] [--anchors 5] [--chain C --of N]
+       [--pairs 3] [--anchors 5] [--chain C --of N] [--max-runs M] [--state FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.scipy.special import logsumexp
 
 from inference import split_merge as sm
 from inference import sweep as sw
@@ -88,31 +106,41 @@ def main(argv=None):
     parser.add_argument("--anchors", type=int, default=5)
     parser.add_argument("--chain", type=int, default=0)
     parser.add_argument("--of", type=int, default=1, help="chains of the fit that --chain is of")
+    parser.add_argument("--state", default=None,
+                        help="npz file of the fit's last draw: read if it exists (no fit), else "
+                             "written after the fit")
     args = parser.parse_args(argv)
 
     y, mask, truth, config, key = (exercise(args.seed) if args.data == "exercise" else
                                    testbed(args.seed, harder=args.data == "harder"))
     if args.of > 1:
         key = jax.random.split(key, args.of)[args.chain]
-    fit = fit_bphmm(key, y, mask, config, args.warmup, args.samples, num_chains=1,
-                    progress_bar=False)
     m = np.asarray(mask)
-    seg = np.asarray(fit.segmentation)
-    counts = np.bincount(seg[m])
-    print(f"Hamming {normalised_hamming(truth, seg, mask):.3f} (fitted frames), states >= 1%: "
-          f"{int(np.sum(counts >= 0.01 * m.sum()))}")
-    for move in ("birth", "death", "split", "merge", "swap"):
-        print(f"{move}: {int(np.sum(fit.stats[f'{move}_accepts']))} of "
-              f"{int(np.sum(fit.stats[f'{move}_tries']))} accepted")
-
-    s = fit.samples
-    f = jnp.asarray(s["features"][0, -1]).astype(bool)
-    z = jnp.asarray(s["states"][0, -1]).astype(jnp.int32)
-    gamma, kappa, mass = (float(np.ravel(s[n])[-1]) for n in
-                          ("transition_concentration", "stickiness", "ibp_mass"))
+    hyper_names = ("transition_concentration", "stickiness", "ibp_mass", "sequence_effects")
+    if args.state and os.path.exists(args.state):
+        last = dict(np.load(args.state))
+    else:
+        fit = fit_bphmm(key, y, mask, config, args.warmup, args.samples, num_chains=1,
+                        progress_bar=False)
+        seg = np.asarray(fit.segmentation)
+        counts = np.bincount(seg[m])
+        print(f"Hamming {normalised_hamming(truth, seg, mask):.3f} (fitted frames), states >= "
+              f"1%: {int(np.sum(counts >= 0.01 * m.sum()))}")
+        for move in ("birth", "death", "split", "merge", "swap"):
+            print(f"{move}: {int(np.sum(fit.stats[f'{move}_accepts']))} of "
+                  f"{int(np.sum(fit.stats[f'{move}_tries']))} accepted")
+        s = fit.samples
+        last = {"features": np.asarray(s["features"][0, -1]),
+                "states": np.asarray(s["states"][0, -1])}
+        last.update({n: np.ravel(s[n])[-1] for n in hyper_names if n in s})
+        if args.state:
+            np.savez(args.state, **last)
+    f = jnp.asarray(last["features"]).astype(bool)
+    z = jnp.asarray(last["states"]).astype(jnp.int32)
+    gamma, kappa, mass = (float(last[n]) for n in hyper_names[:3])
     fam = sw.EmissionFamily(config)
     if config.sequence_effects is not None and config.resample_sequence_effects:
-        fam = fam.with_concentration(float(np.ravel(s["sequence_effects"])[-1]))
+        fam = fam.with_concentration(float(last["sequence_effects"]))
     data = sw.make_data(fam, *sw.validate_data(y, mask, config))
     prior1 = fam.prior(data, 1)
     num_feat = config.num_features
@@ -171,13 +199,20 @@ def main(argv=None):
         codes = sm._provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config)
         log_q = [sm._allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, c,
                               codes[1], True, z == kb, opt_now)[2] for c in codes]
+        num_parts = 2.0
+        if config.split_merge_max_runs:
+            _, _, q_runs, eligible = sm._allocate_runs(
+                key, data, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                config.split_merge_max_runs, True, z == kb, opt_now)
+            log_q.append(q_runs)
+            num_parts = num_parts + eligible
         log_anchor = (sm._first_anchor_log_probs(z, data.usable, num_feat)[a1]
                       + second_anchor(a1, z, stats_z)[a2]
                       - sm._first_anchor_log_probs(z_m, data.usable, num_feat)[a1]
                       - second_anchor(a1, z_m, sm._partner_stats(fam, data, z_m, num_feat))[a2])
         n_free = jnp.maximum(jnp.sum(~jnp.any(f_m, 0)), 1).astype(log_anchor.dtype)
         ratio = (target(f_m, z_m, ka, kb) - target(f, z, ka, kb) - log_anchor
-                 + jnp.logaddexp(*log_q) - jnp.log(2.0) - jnp.log(n_free))
+                 + logsumexp(jnp.stack(log_q)) - jnp.log(num_parts) - jnp.log(n_free))
         return log_q, ratio
 
     zn = np.asarray(z)
@@ -201,9 +236,10 @@ def main(argv=None):
               f"{np.flatnonzero(np.any((zn == b) & m, 1)).tolist()}): gain {g:+.1f} nats, "
               f"P(proposed in a try) {float(propose_prob(a, b)):.4f}")
         for i in range(args.anchors):
-            (q1, q2), ratio = reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(in_a)),
-                                            int(rng.choice(in_b)))
-            print(f"    log q {float(q1):.1f} / {float(q2):.1f}, log ratio {float(ratio):+.1f}")
+            log_q, ratio = reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(in_a)),
+                                         int(rng.choice(in_b)))
+            print(f"    log q {' / '.join(f'{float(q):.1f}' for q in log_q)}, log ratio "
+                  f"{float(ratio):+.1f}")
     print("next pairs:", ", ".join(f"{a} + {b} {g:+.1f}" for g, a, b in
                                    gains[args.pairs:args.pairs + 3]))
 

@@ -157,6 +157,13 @@ class BPHMMConfig:
       split_merge_launch_iters: anchored 2-means iterations that seed the split proposal.
       split_merge_anchor_window: half-width (frames) of the neighbourhood of each anchor that
         the split proposal's first plug-in emissions are fitted to.
+      split_merge_max_runs: > 0: the split proposal's mixture gets a third allocation, of
+        whole runs of the state's frames by their collapsed predictive
+        (``inference.split_merge._allocate_runs``), whenever the merged state has at most
+        this many runs (64 is a sensible value; the cost grows with it). It lets two states
+        holding bouts of one behaviour merge, but it did not change the exercise or testbed
+        benchmarks and costs ~10% of a sweep, so 0 (off) is the default
+        (``benchmarks/bench_exercise.py``).
       num_hyper_steps: MH steps per sweep on each of stickiness and transition concentration.
       hyper_step_size: random-walk step (log scale) of those MH steps.
       anneal_sweeps: the first this many sweeps (warmup only: ``fit_bphmm`` refuses more
@@ -202,6 +209,7 @@ class BPHMMConfig:
     num_swaps: int | None = None
     split_merge_launch_iters: int = 2
     split_merge_anchor_window: int = 5
+    split_merge_max_runs: int = 0
     num_hyper_steps: int = 10
     hyper_step_size: float = 0.5
     anneal_sweeps: int = 0
@@ -214,7 +222,7 @@ class BPHMMConfig:
         for name in ("num_features", "ar_order", "birth_window", "split_merge_launch_iters"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 1)
         for name in ("num_birth_proposals", "num_split_merge", "num_hyper_steps",
-                     "split_merge_anchor_window", "anneal_sweeps"):
+                     "split_merge_anchor_window", "split_merge_max_runs", "anneal_sweeps"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 0)
         if not isinstance(self.moves, tuple) or not set(self.moves) <= set(MOVES):
             fail("moves", f"must be a tuple of moves from {MOVES}")

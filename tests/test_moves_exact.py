@@ -277,10 +277,11 @@ def sm_problem(emission):
         y, mask, config, hyper = sm_problem("gaussian")
         return y, mask, config.replace(sequence_effects=0.5), hyper
     # Anchor neighbourhoods of +-1 frame: narrower than the sequences, so the two provisional
-    # assignments of the split proposal's mixture differ and both halves are exercised.
+    # assignments of the split proposal's mixture differ and both halves are exercised; the
+    # run allocation on (off by default), so the exact tests check the three-part mixture.
     common = {"num_features": 3, "emission": emission, "prior_dof": 4.0,
               "prior_cov_scale": 0.3, "split_merge_launch_iters": 2,
-              "split_merge_anchor_window": 1}
+              "split_merge_anchor_window": 1, "split_merge_max_runs": 8}
     if emission == "gaussian":
         y = np.array([[-1.0, -0.8, 1.1], [1.2, 0.0, -0.9]])
         mask = np.array([[1, 1, 1], [1, 0, 1]], bool)  # frame (1, 1) missing
@@ -485,6 +486,88 @@ def test_pair_chain_draws_its_own_exact_law(x64):
     # Each draw's log q is its exact probability, and the draws follow that law.
     np.testing.assert_allclose(np.asarray(log_qs), np.log(probs[codes]), atol=1e-10)
     assert pooled_chisquare(np.bincount(codes, minlength=probs.size), probs) > P_FLOOR
+
+
+@pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
+def test_segment_stats_are_the_families_sums(x64, emission):
+    """:func:`inference.split_merge._segment_stats` (each frame's statistics from a window of
+    its lags, scattered into segments in chunks) equals the families' own one-hot sums of
+    each segment, with masked frames, VAR(2) lags across a gap, and sequence offsets."""
+    config = {"gaussian": BPHMMConfig(num_features=3),
+              "ar2": BPHMMConfig(num_features=3, emission="ar", ar_order=2),
+              "ar_offsets": BPHMMConfig(num_features=3, emission="ar",
+                                        sequence_effects=0.5)}[emission]
+    rng = np.random.default_rng(5)
+    y = rng.normal(size=(3, 11, 2))
+    mask = rng.random((3, 11)) > 0.2
+    segment = rng.integers(0, 6, (3, 11))  # 5: no segment
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y), jnp.asarray(mask))
+    got = sm._segment_stats(fam, data, jnp.asarray(segment, jnp.int32), 5, chunk=7)
+    want = sm._tree_sum0(sm._half_stats(fam, data.y, data.mask, jnp.asarray(segment), num=5))
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("anchors", ["two_runs", "one_run"])
+def test_run_allocation_draws_its_own_exact_law(x64, anchors):
+    """The split proposal's run allocation (:func:`inference.split_merge._allocate_runs`),
+    for each of three visiting orders: its evaluated probabilities sum to 1 over every
+    (part, options) pair, parts that change halves twice within a run included (probability
+    0), and its draws follow them, each draw's log q being its evaluated one. Five runs of up
+    to 5 frames (so cut positions matter), with sequence offsets; anchors in two runs, or
+    both in one run (which must be cut between them)."""
+    _, _, config, _ = sm_problem("gaussian_offsets")
+    y = np.random.default_rng(7).normal(0.0, 1.0, (2, 8))
+    mask = np.ones((2, 8), bool)
+    mask[1, 2] = False  # a merged frame without a likelihood
+    merged = np.array([[1, 1, 1, 1, 1, 0, 1, 1], [1, 0, 1, 1, 1, 0, 0, 1]], bool)
+    a1, a2 = ((0, 1), (1, 3)) if anchors == "two_runs" else ((0, 3), (0, 0))
+    anchor_a, anchor_b = np.zeros_like(merged), np.zeros_like(merged)
+    anchor_a[a1], anchor_b[a2] = True, True
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y[..., None]), jnp.asarray(mask))
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]),
+                          fam.prior(data, 1))
+    cells = np.flatnonzero(merged)
+    parts = np.zeros((2 ** cells.size, merged.size), bool)
+    for i, bits in enumerate(itertools.product([0, 1], repeat=cells.size)):
+        parts[i, cells] = bits
+    opts = np.array(list(itertools.product(range(3), repeat=2)), np.int32)
+
+    def run(key, order_key, evaluate, x, opt):
+        return sm._allocate_runs(key, data, fam, prior2, jnp.asarray(merged),
+                                 jnp.asarray([True, True]), jnp.asarray(anchor_a),
+                                 jnp.asarray(anchor_b), 8, evaluate, x.reshape(merged.shape),
+                                 opt, order_key=order_key)
+
+    def law(order_key):  # [parts, opts] log q
+        def one(x, opt):
+            return run(jax.random.PRNGKey(0), order_key, True, x, opt)[2]
+        return jax.vmap(jax.vmap(one, (None, 0)), (0, None))(jnp.asarray(parts),
+                                                             jnp.asarray(opts))
+
+    def draw(key, order_key):
+        return run(key, order_key, False, jnp.zeros(merged.size, bool),
+                   jnp.zeros(2, jnp.int32))
+
+    law, draw = jax.jit(law), jax.jit(jax.vmap(draw, (0, None)))
+    num_draws = 20_000
+    for o in range(3):
+        order_key = jax.random.PRNGKey(100 + o)
+        log_q = np.asarray(law(order_key))
+        np.testing.assert_allclose(special.logsumexp(log_q), 0.0, atol=1e-10)
+        possible = np.isfinite(log_q)
+        assert 100 < possible.sum() < possible.size, possible.sum()
+        xs, opt, lqs, eligible = draw(jax.random.split(jax.random.PRNGKey(o), num_draws),
+                                      order_key)
+        assert np.all(eligible)
+        code_x = np.asarray(xs).reshape(num_draws, -1)[:, cells] @ (
+            2 ** np.arange(cells.size)[::-1])
+        code_opt = np.asarray(opt) @ np.array([3, 1])
+        np.testing.assert_allclose(np.asarray(lqs), log_q[code_x, code_opt], atol=1e-9)
+        counts = np.bincount(code_x * opts.shape[0] + code_opt, minlength=log_q.size)
+        assert pooled_chisquare(counts, np.exp(log_q).ravel()) > P_FLOOR
 
 
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
