@@ -40,8 +40,8 @@ the same chains with the medoid over both chains, then the sampler before::
     | offsets | 18/19/15 (12/12/12)  | 0.177/0.210/0.121   | 0.169 | 7.61 / 2.24      |
 
 With the run allocation (``--seeds 3 --versions bias_runs,offsets_runs``, 2026-12-22, 2-core
-CPU shared with other jobs; the "bias" and "offsets" rows above are the same fits without
-it)::
+CPU shared with other jobs; the first "bias" and "offsets" rows above are the same seeds and
+keys without it, a chain that has not changed since)::
 
     | bias_runs    | 19/22/16 (12/12/12)  | 0.255/0.291/0.162   | 0.236 | >100 / 1.81      |
     | offsets_runs | 16/21/12 (12/12/12)  | 0.217/0.258/0.054   | 0.176 | 5.64 / 2.82      |

@@ -161,7 +161,7 @@ class BPHMMConfig:
         whole runs of the state's frames by their collapsed predictive
         (``inference.split_merge._allocate_runs``), whenever the merged state has at most
         this many runs (64 is a sensible value; the cost grows with it). It lets two states
-        holding bouts of one behaviour merge, but it did not change the exercise or testbed
+        holding bouts of one behaviour merge, but it did not improve the exercise or testbed
         benchmarks and costs ~10% of a sweep, so 0 (off) is the default
         (``benchmarks/bench_exercise.py``).
       num_hyper_steps: MH steps per sweep on each of stickiness and transition concentration.

@@ -20,7 +20,7 @@ from models.bphmm import BPHMMConfig, FeatureMarkovChain, InverseWishart, bphmm_
     ("stickiness_prior", (1.0, 0.0)), ("num_birth_proposals", -1),
     ("prior_cov_scale", float("nan")), ("prior_cov_from", "median"), ("moves", ("births", "x")),
     ("birth_prior_weight", 1.0), ("num_split_merge", -1), ("anneal_sweeps", -1),
-    ("anneal_from", 0.0), ("anneal_from", 1.5),
+    ("anneal_from", 0.0), ("anneal_from", 1.5), ("split_merge_max_runs", -1),
 ])
 def test_config_rejects_bad_values(field, value):
     # A float where an integer is needed is a TypeError (models/validation.py's rule).
