@@ -106,6 +106,8 @@ def main(argv=None):
     parser.add_argument("--anchors", type=int, default=5)
     parser.add_argument("--chain", type=int, default=0)
     parser.add_argument("--of", type=int, default=1, help="chains of the fit that --chain is of")
+    parser.add_argument("--max-runs", type=int, default=0,
+                        help="BPHMMConfig.split_merge_max_runs (the run allocation; 0: off)")
     parser.add_argument("--state", default=None,
                         help="npz file of the fit's last draw: read if it exists (no fit), else "
                              "written after the fit")
@@ -113,6 +115,7 @@ def main(argv=None):
 
     y, mask, truth, config, key = (exercise(args.seed) if args.data == "exercise" else
                                    testbed(args.seed, harder=args.data == "harder"))
+    config = config.replace(split_merge_max_runs=args.max_runs)
     if args.of > 1:
         key = jax.random.split(key, args.of)[args.chain]
     m = np.asarray(mask)
@@ -231,13 +234,16 @@ def main(argv=None):
           f"(neighbourhoods / launch) with the merge's log MH ratio:")
     for g, a, b in gains[:args.pairs]:
         in_a, in_b = np.flatnonzero((zn == a) & m), np.flatnonzero((zn == b) & m)
+        # Anchors among usable frames only (for VAR, not a sequence's first frames): the
+        # anchor laws give the others probability 0, and their ratio would be NaN.
+        use_a, use_b = (np.flatnonzero((zn == k) & np.asarray(data.usable)) for k in (a, b))
         print(f"  {a} + {b} ({in_a.size} + {in_b.size} frames, used by sequences "
               f"{np.flatnonzero(np.any((zn == a) & m, 1)).tolist()} / "
               f"{np.flatnonzero(np.any((zn == b) & m, 1)).tolist()}): gain {g:+.1f} nats, "
               f"P(proposed in a try) {float(propose_prob(a, b)):.4f}")
         for i in range(args.anchors):
-            log_q, ratio = reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(in_a)),
-                                         int(rng.choice(in_b)))
+            log_q, ratio = reverse_log_q(jax.random.PRNGKey(i), int(rng.choice(use_a)),
+                                         int(rng.choice(use_b)))
             print(f"    log q {' / '.join(f'{float(q):.1f}' for q in log_q)}, log ratio "
                   f"{float(ratio):+.1f}")
     print("next pairs:", ", ".join(f"{a} + {b} {g:+.1f}" for g, a, b in
