@@ -493,6 +493,8 @@ def _allocate_runs(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, max
     positions = jnp.maximum(length - 1, 1).astype(dtype)  # where a run can be cut
     log_cut = jnp.log(jnp.asarray(_RUN_CUT, dtype)) - jnp.log(positions)
     log_whole = jnp.where(length >= 2, jnp.log1p(-jnp.asarray(_RUN_CUT, dtype)), 0.0)
+    # A non-anchor run's kinds 2 and 3 (cut, either half first) each; the position is apart.
+    log_cut_kind = jnp.where(length >= 2, jnp.log(jnp.asarray(_RUN_CUT / 2, dtype)), -jnp.inf)
 
     # The anchors' runs: an anchor's part stays in its half.
     same = run_a == run_b
@@ -560,10 +562,9 @@ def _allocate_runs(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, max
         lm_new = _half_log_marginals(fam, prior2, grow)  # run j in a (column 0) or in b
         d = (lm_new[1] - lm[1]) - (lm_new[0] - lm[0])  # log p(b) - log p(a), given whole
         # The kinds' probabilities (a cut's position is uniform, drawn beforehand).
-        log_cut_kind = jnp.where(length[j] >= 2, jnp.log(jnp.asarray(_RUN_CUT / 2, dtype)),
-                                 -jnp.inf)
         log_p = jnp.stack([log_whole[j] + jax.nn.log_sigmoid(-d),
-                           log_whole[j] + jax.nn.log_sigmoid(d), log_cut_kind, log_cut_kind])
+                           log_whole[j] + jax.nn.log_sigmoid(d), log_cut_kind[j],
+                           log_cut_kind[j]])
         drawn = jax.random.categorical(jax.random.fold_in(k_visit, j), log_p).astype(jnp.int32)
         k = jnp.where(evaluate, kind[j], drawn)
         c = jnp.where(evaluate, cut[j], cut_any[j])
