@@ -45,7 +45,14 @@ One try:
    so merges that raise the target by +54 nats were never accepted; the run allocation gives
    it about -10 (``benchmarks/split_merge_diagnosis.py``). Every choice has an exact probability, so
    ``q(split | merged)`` is exact in both directions (a merge evaluates the probability that
-   the split proposal would recreate the current state).
+   the split proposal would recreate the current state). On long sequences the two
+   frame-level allocations run on a compact view (:func:`_compact_view`): each sequence's
+   merged frames and the ``max(order, 1)`` frames before each (a VAR frame's lags; the frame
+   before a run keeps two runs apart), padded to the least of a few widths
+   (:func:`compact_frame_widths`) that holds them, chosen by ``lax.switch``. Every frame
+   keeps its lags, runs and backward-pass uniform, so the view draws the same split with the
+   same ``q`` up to the order of floating-point sums (tested against the whole sequences);
+   a state that covers a fraction of the frames costs about that fraction.
 4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchors | split)
    - log P(anchors | merged) - log q(split | merged) + log n_free(merged)``, and the merge
    ratio is its inverse.
@@ -140,13 +147,16 @@ def _pair_chain(e, merged, rho):
     return pred + diff, log_z, path_log_joint, end, jnp.log(rho) - jnp.log1p(-rho)
 
 
-def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt_given):
+def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt_given,
+                       frames=None):
     """Option (0: a only, 1: b only, 2: both; log weights ``log_w`` [3]) and part x [T]
     (True = b) of one sequence, with the log probability of the choice; in evaluate mode, of
     the given choice. Under option 2 the part is drawn by forward filtering, backward sampling
     of the two-state chain with emission weights ``emission()`` [T, 2]; the other options
     need neither those weights nor the two passes over the frames (most sequences of most
-    tries), so they run only under option 2."""
+    tries), so they run only under option 2. ``frames`` (compact views): (each frame's index
+    in the sequence [T], the sequence's length), so that every frame gets the uniform it
+    gets on the whole sequence, and the view draws the same part."""
     k_opt, k_path = jax.random.split(key)
     opt = jnp.where(evaluate, opt_given,
                     jax.random.categorical(k_opt, log_w).astype(jnp.int32))
@@ -158,7 +168,11 @@ def _allocate_sequence(key, emission, merged, rho, log_w, evaluate, x_given, opt
         def draw():
             # x_t = 1 with probability sigmoid(filtered log-odds + the step to x_{t+1}'s log
             # odds), i.e. when logit(u_t) is below it; logit(u) over all frames at once.
-            u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
+            if frames is None:
+                u = jax.random.uniform(k_path, merged.shape, dtype=e.dtype)
+            else:
+                index, length = frames
+                u = jax.random.uniform(k_path, (length + 1,), dtype=e.dtype)[index]
             logit_u = jnp.log(u) - jnp.log1p(-u)
 
             def bwd(nxt, inp):
@@ -261,20 +275,22 @@ def _whole_stats(fam, data, merged):
     return _half_stats(fam, data.y, data.mask, code, num=1)
 
 
-def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None):
+def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None,
+                       time=None):
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
     the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them
-    (``shared``: :func:`_shared_offsets`, when the caller has them)."""
-    dtype = prior2.dof.dtype
+    (``shared``: :func:`_shared_offsets`, when the caller has them; ``time`` [N, T]: each
+    frame's index in its sequence, when the frames are a compact view, :func:`_compact_view`)."""
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
     # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
     # one frame alone cannot fit a VAR.
     h = config.split_merge_anchor_window
-    near = jnp.ones((1, 1, 2 * h + 1), dtype)
+    if time is None:
+        time = jnp.broadcast_to(jnp.arange(merged.shape[1]), merged.shape)
 
     def around(anchor):
-        return lax.conv_general_dilated(anchor[:, None].astype(dtype), near, (1,),
-                                        [(h, h)])[:, 0] > 0
+        t_anchor = jnp.sum(jnp.where(anchor, time, 0))
+        return jnp.any(anchor, axis=1, keepdims=True) & (jnp.abs(time - t_anchor) <= h)
 
     near_a, near_b = around(anchor_a), around(anchor_b)
     seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
@@ -294,7 +310,7 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *,
 
 
 def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, launched,
-              evaluate, x_given, opt_given, *, inputs=None):
+              evaluate, x_given, opt_given, *, inputs=None, frames=None):
     """Sequential allocation of the merged frames (module docstring, step 3).
 
     merged [N, T]: frames of the feature to split; anchor_a / anchor_b [N, T] one-hot; codes
@@ -302,7 +318,9 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
     with sequence offsets, sets the visited sequence's own offsets); launched [N, T]: the
     anchored 2-means assignment, whose part of each sequence represents option "both";
     inputs: (:func:`_half_stats` of codes and of launched, :func:`_whole_stats`,
-    :func:`_shared_offsets`) when the caller has them.
+    :func:`_shared_offsets`) when the caller has them; frames: on a compact view
+    (:func:`_compact_view`), its index [N, T] of each frame in its sequence and the
+    sequences' length.
     Returns (x [N, T] True = second half, opt [N], log q).
     """
     num_seq, num_frames = merged.shape
@@ -360,8 +378,9 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
                 jax.tree.map(lambda w, o: jnp.concatenate([o, w], 1), whole_s, none))
                 + _path_log_prior(jnp.ones_like(merged_s), merged_s, rho)),
             predictive(row(represent, s)) + _path_log_prior(x_rep, merged_s, rho)])
-        x_s, opt_s, lq = _allocate_sequence(key_s, emission, merged_s, rho, log_w, evaluate,
-                                            x_given[s], opt_given[s])
+        x_s, opt_s, lq = _allocate_sequence(
+            key_s, emission, merged_s, rho, log_w, evaluate, x_given[s], opt_given[s],
+            None if frames is None else (frames[0][s], frames[1]))
         code = jnp.where(merged_s, x_s.astype(jnp.int32), 2)
         stats_s = _half_stats(fam, y_s, mask_s, code[None])
         allocated = jax.tree.map(lambda a, b: a.at[s].set(b[0]), allocated, stats_s)
@@ -596,16 +615,78 @@ def _allocate_runs(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, max
     return x, opt, jnp.where(eligible, log_q, -jnp.inf), eligible
 
 
-def _first_anchor_log_probs(z, usable, num_feat):
+# Compact views of the frames (split_merge_once): widths T // d for these d, where at least
+# MIN_COMPACT_FRAMES (each width compiles the proposal once more, and short sequences gain
+# little).
+COMPACT_FRAME_DIVISORS = (8, 4, 2)
+MIN_COMPACT_FRAMES = 512
+
+
+def compact_frame_widths(num_frames):
+    """The widths of the compact views of sequences of ``num_frames`` frames, ascending."""
+    return tuple(sorted({num_frames // d for d in COMPACT_FRAME_DIVISORS
+                         if num_frames // d >= MIN_COMPACT_FRAMES}))
+
+
+def _kept_frames(merged, order):
+    """``[N, T]`` the frames a split proposal reads: the merged ones and the ``max(order, 1)``
+    frames before each (a VAR frame's lags; the frame before a run, not merged, keeps two
+    runs apart, so the proposal's two-state chain sees the same runs)."""
+    keep = merged
+    for lag in range(1, max(order, 1) + 1):
+        keep = keep | jnp.pad(merged[:, lag:], ((0, 0), (0, lag)))
+    return keep
+
+
+def _compact_view(data, keep, width):
+    """Each sequence's kept frames (:func:`_kept_frames`) in order, padded to ``width`` with
+    frames of no data. Returns (index [N, width]: each one's frame in its sequence, T for
+    padding; the view, a :class:`inference.sweep.SweepData`; ``take(a)``: an [N, T] array
+    at the view's frames; ``back(x)``: a view's [N, width] values at their frames, zero at
+    the others). A proposal reads the same frames, lags and runs in the view as in the
+    sequences, so it draws the same split, up to the order of floating-point sums."""
+    num_seq = keep.shape[0]
+    rows = jnp.arange(num_seq)[:, None]
+    filled = jnp.cumsum(keep, axis=1, dtype=jnp.int32)  # kept frames up to each frame
+    # The j-th kept frame is the first frame with j + 1 kept up to it (gathers, no scatter).
+    index = jax.vmap(lambda c: jnp.searchsorted(c, jnp.arange(1, width + 1, dtype=c.dtype)))(
+        filled).astype(jnp.int32)
+
+    def take(a):
+        pad = jnp.zeros((num_seq, 1) + a.shape[2:], a.dtype)
+        return jnp.concatenate([a, pad], 1)[rows, index]
+
+    def back(x):
+        at = jnp.take_along_axis(x, jnp.clip(filled - 1, 0, width - 1), axis=1)
+        return jnp.where(keep, at, jnp.zeros((), x.dtype))
+
+    view = data._replace(y=take(data.y), mask=take(data.mask), usable=take(data.usable),
+                         extent=take(data.extent))
+    return index, view, take, back
+
+
+def _state_sizes(z, usable, num_feat, dtype):
+    """[L] the number of usable frames in each state (a scatter over the frames: a try
+    makes one and updates it for the other configuration)."""
+    return jnp.zeros(num_feat, dtype).at[z.reshape(-1)].add(usable.reshape(-1).astype(dtype))
+
+
+def _first_anchor_log_probs(z, usable, num_feat, frames=None, n_k=None):
     """[N*T] log P(anchor 1 = frame | z): an even mixture of the uniform law on usable frames
     and "a state uniformly among those in use, then one of its frames", so that small states
-    (the usual spurious ones) are picked as often as large ones."""
+    (the usual spurious ones) are picked as often as large ones. ``frames``: at these flat
+    frame indices only; ``n_k``: :func:`_state_sizes` of z, when the caller has them."""
     zf, u = z.reshape(-1), usable.reshape(-1)
-    n_k = jnp.zeros(num_feat, jnp.float32).at[zf].add(u.astype(jnp.float32))
+    if n_k is None:
+        n_k = _state_sizes(z, usable, num_feat, jnp.float32)
     num_used = jnp.sum(n_k > 0)
+    if frames is not None:
+        zf, u_at = zf[frames], u[frames]
+    else:
+        u_at = u
     lp = jnp.logaddexp(jnp.log(0.5) - jnp.log(jnp.sum(u)),
                        jnp.log(0.5) - jnp.log(num_used) - jnp.log(jnp.maximum(n_k[zf], 1.0)))
-    return jnp.where(u, lp, -jnp.inf)
+    return jnp.where(u_at, lp, -jnp.inf)
 
 
 def _partner_stats(fam, data, z, num):
@@ -622,15 +703,16 @@ def _state_axis(fam):
     return 0 if fam.concentration is None else 1
 
 
-def _merge_partner_log_probs(ka, z, stats, data, prior_all, fam):
+def _merge_partner_log_probs(ka, z, stats, data, prior_all, fam, n_k=None):
     """[L] log P(partner state | anchor 1's state ka, z): a softmax over the other used states
     of the gain in the emission marginal likelihood from pooling their frames with ka's
     (``stats``: :func:`_partner_stats` under z; any function of (z, y) keeps the ratio exact,
-    and this one ranks duplicates and look-alike small states first). All -inf when no other
-    state is used."""
+    and this one ranks duplicates and look-alike small states first; ``n_k``:
+    :func:`_state_sizes` of z, when the caller has them). All -inf when no other state is
+    used."""
     num_feat = prior_all.dof.shape[0]
-    dtype = prior_all.dof.dtype
-    n_k = jnp.zeros(num_feat, dtype).at[z.reshape(-1)].add(data.usable.reshape(-1).astype(dtype))
+    if n_k is None:
+        n_k = _state_sizes(z, data.usable, num_feat, prior_all.dof.dtype)
     axis = _state_axis(fam)
 
     def score(st):
@@ -646,56 +728,70 @@ def _merge_partner_log_probs(ka, z, stats, data, prior_all, fam):
     return jnp.where(jnp.any(ok), jax.nn.log_softmax(jnp.where(ok, gain, -jnp.inf)), -jnp.inf)
 
 
-def _second_anchor_log_probs(a1, z, data, partner):
+def _second_anchor_log_probs(a1, z, data, partner, *, frames=None, similar=None, n_k=None):
     """[N*T] log P(anchor 2 = frame | anchor 1, z): an even mixture of the uniform law on the
     other usable frames, a law favouring frames whose data are close to anchor 1's (squared
     distance relative to its mean over frames; proposes merges of look-alike states), the
     uniform law on the other usable frames of anchor 1's state (proposes splits), and "a
     partner state from ``partner`` (:func:`_merge_partner_log_probs` at this z), then one of
-    its frames uniformly" (proposes the merges the data favour, whatever their size). Also
-    returns whether any other frame is usable."""
+    its frames uniformly" (proposes the merges the data favour, whatever their size).
+
+    Returns (the law, whether any other frame is usable, the second part's law, which does
+    not depend on z). ``frames`` with ``similar`` (that part, from a call at another z): the
+    law at these flat frame indices only, without a pass over the data; ``n_k``:
+    :func:`_state_sizes` of z, when the caller has them."""
     dim = data.y.shape[-1]
     usable = data.usable.reshape(-1)
     zf = z.reshape(-1)
-    y = data.y.reshape(-1, dim)
-    d2 = jnp.sum((y - y[a1]) ** 2, -1)
-    ok = usable & (jnp.arange(usable.size) != a1)
-    scale = jnp.sum(jnp.where(ok, d2, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
-    similar = jnp.where(ok, -2.0 * d2 / jnp.maximum(scale, jnp.finfo(d2.dtype).tiny), -jnp.inf)
-    uniform = jnp.where(ok, 0.0, -jnp.inf)
-    same = ok & (zf == zf[a1])
-    n_k = jnp.zeros(partner.shape[0], d2.dtype).at[zf].add(usable.astype(d2.dtype))
+    index = jnp.arange(usable.size)
+    ok = usable & (index != a1)
+    num_ok = jnp.sum(ok)
+    if similar is None:
+        y = data.y.reshape(-1, dim)
+        d2 = jnp.sum((y - y[a1]) ** 2, -1)
+        scale = jnp.sum(jnp.where(ok, d2, 0.0)) / jnp.maximum(num_ok, 1)
+        similar = jax.nn.log_softmax(
+            jnp.where(ok, -2.0 * d2 / jnp.maximum(scale, jnp.finfo(d2.dtype).tiny), -jnp.inf))
+    dtype = similar.dtype
+    if n_k is None:
+        n_k = _state_sizes(z, data.usable, partner.shape[0], dtype)
+    num_same = n_k[zf[a1]] - 1.0  # the other frames of anchor 1's state (anchor 1 is usable)
     has_partner = jnp.any(jnp.isfinite(partner))
-    parts = [jax.nn.log_softmax(uniform), jax.nn.log_softmax(similar),
-             jnp.where(jnp.any(same), jax.nn.log_softmax(jnp.where(same, 0.0, -jnp.inf)),
-                       -jnp.inf),
-             jnp.where(usable & has_partner,
-                       partner[zf] - jnp.log(jnp.maximum(n_k[zf], 1.0)), -jnp.inf)]
+    at = index if frames is None else frames
+    ok_at, z_at = ok[at], zf[at]
+    parts = [jnp.where(ok_at, -jnp.log(num_ok.astype(dtype)), -jnp.inf), similar[at],
+             jnp.where(ok_at & (z_at == zf[a1]), -jnp.log(num_same), -jnp.inf),
+             jnp.where(usable[at] & has_partner,
+                       partner[z_at] - jnp.log(jnp.maximum(n_k[z_at], 1.0)), -jnp.inf)]
     # An empty part (anchor 1 alone in its state, or no other state used) leaves the others.
-    num_parts = 2.0 + jnp.any(same) + has_partner
-    return logsumexp(jnp.stack(parts), axis=0) - jnp.log(num_parts), jnp.any(ok)
+    num_parts = 2.0 + (num_same > 0) + has_partner
+    return logsumexp(jnp.stack(parts), axis=0) - jnp.log(num_parts), num_ok > 0, similar
 
 
-def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass):
+def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass, *,
+                     frame_widths=()):
     """One split-merge try; ``stats``: :func:`_partner_stats` of every state under z (for
-    the partner law). Returns (f, z, stats, is_split, tried, accepted)."""
+    the partner law); ``frame_widths``: the widths of the compact views of the frames that
+    the frame-level allocations may run on (:func:`compact_frame_widths`; () = all frames).
+    Returns (f, z, stats, is_split, tried, accepted)."""
     num_seq, num_frames = z.shape
     dtype = prior1.dof.dtype
     prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
     k_a1, k_a2, k_slot, k_mix, k_alloc, k_acc = jax.random.split(key, 6)
     num_feat = f.shape[1]
-    a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat))
-    a1 = a1.astype(jnp.int32)
+    n_k = _state_sizes(z, data.usable, num_feat, dtype)
+    a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat,
+                                                              n_k=n_k)).astype(jnp.int32)
     prior_all = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (num_feat,) + a.shape[1:]),
                              prior1)
     flat = z.reshape(-1)
     ka = flat[a1]  # anchor 1's state in both configurations
 
-    def second_anchor(zc, stats_c):
-        partner = _merge_partner_log_probs(ka, zc, stats_c, data, prior_all, fam)
-        return _second_anchor_log_probs(a1, zc, data, partner)
+    def second_anchor(zc, stats_c, n_c, **at):
+        partner = _merge_partner_log_probs(ka, zc, stats_c, data, prior_all, fam, n_k=n_c)
+        return _second_anchor_log_probs(a1, zc, data, partner, n_k=n_c, **at)
 
-    logits2, have_pair = second_anchor(z, stats)
+    logits2, have_pair, similar = second_anchor(z, stats, n_k)
     a2 = jax.random.categorical(k_a2, logits2).astype(jnp.int32)
     kb_now = flat[a2]
     is_split = ka == kb_now
@@ -717,12 +813,6 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     # et al.; good at recreating any split of one behaviour, so duplicates can merge) or the
     # anchored 2-means launch (good at separating two behaviours). Both share the visiting
     # order (same key); the split is drawn from one and scored under both.
-    # One pass over the frames for each set of statistics, shared by both allocations.
-    whole = _whole_stats(fam, data, merged)
-    shared = _shared_offsets(fam, prior2, whole)
-    seeds, launched = _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config,
-                                         shared=shared)
-    seed_stats, launch_stats = (_half_stats(fam, data.y, data.mask, c) for c in (seeds, launched))
     # A third allocation, of whole runs (_allocate_runs), joins the mixture where it applies
     # (off, the key stream and so the chain are those of the two-part mixture).
     max_runs = config.split_merge_max_runs
@@ -740,15 +830,51 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     def pick(a, b):
         return jax.tree.map(lambda u, v: jnp.where(use_launch, u, v), a, b)
 
-    first, second = jnp.where(use_launch, launched, seeds), jnp.where(use_launch, seeds, launched)
-    x, opt, log_q1 = _allocate(
-        k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b, first, launched,
-        ~is_split | use_runs, jnp.where(is_split, x_runs, z == kb),
-        jnp.where(is_split, opt_runs, opt_now),
-        inputs=(pick(launch_stats, seed_stats), launch_stats, whole, shared))
-    _, _, log_q2 = _allocate(
-        k_alloc, data, fam, prior2, merged, in_s, anchor_a, anchor_b, second, launched, True, x,
-        opt, inputs=(pick(seed_stats, launch_stats), launch_stats, whole, shared))
+    x_given = jnp.where(is_split, x_runs, z == kb)
+    opt_given = jnp.where(is_split, opt_runs, opt_now)
+
+    def allocations(view, merged, anchor_a, anchor_b, x_given, time=None):
+        """(x, opt, log q of both frame-level allocations) on a view of the frames (``time``:
+        a compact view's index of each frame in its sequence)."""
+        # One pass over the frames for each set of statistics, shared by both allocations.
+        whole = _whole_stats(fam, view, merged)
+        shared = _shared_offsets(fam, prior2, whole)
+        seeds, launched = _provisional_codes(view, fam, prior2, merged, anchor_a, anchor_b,
+                                             config, shared=shared, time=time)
+        seed_stats, launch_stats = (_half_stats(fam, view.y, view.mask, c)
+                                    for c in (seeds, launched))
+        first = jnp.where(use_launch, launched, seeds)
+        second = jnp.where(use_launch, seeds, launched)
+        x, opt, log_q1 = _allocate(
+            k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, first, launched,
+            ~is_split | use_runs, x_given, opt_given,
+            inputs=(pick(launch_stats, seed_stats), launch_stats, whole, shared),
+            frames=None if time is None else (time, num_frames))
+        _, _, log_q2 = _allocate(
+            k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, second, launched,
+            True, x, opt, inputs=(pick(seed_stats, launch_stats), launch_stats, whole, shared))
+        return x, opt, log_q1, log_q2
+
+    def full():
+        return allocations(data, merged, anchor_a, anchor_b, x_given)
+
+    if frame_widths:
+        # A compact view of the frames the proposal reads, at the least width that holds
+        # them (a split of a small state reads a small part of the frames).
+        keep = _kept_frames(merged, getattr(fam.family, "order", 0))
+
+        def compact(width):
+            def branch():
+                index, view, take, back = _compact_view(data, keep, width)
+                x, *rest = allocations(view, take(merged), take(anchor_a), take(anchor_b),
+                                       take(x_given), time=index)
+                return (back(x), *rest)
+            return branch
+
+        which = jnp.searchsorted(jnp.asarray(frame_widths), jnp.max(jnp.sum(keep, 1)))
+        x, opt, log_q1, log_q2 = lax.switch(which, [compact(w) for w in frame_widths] + [full])
+    else:
+        x, opt, log_q1, log_q2 = full()
     log_q = jnp.logaddexp(log_q1, log_q2)
     if max_runs:
         # The run allocation's own probability of the split: what it returned, unless a
@@ -786,10 +912,18 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
         return jnp.moveaxis(a, 0, axis)
 
     stats_other = jax.tree.map(other, stats, part)
-    second_other = second_anchor(jnp.where(is_split, z_split, z_merged), stats_other)[0][a2]
+    # The state sizes likewise: a split moves its second part's usable frames to kb.
+    moved = jnp.sum(merged & x & data.usable).astype(dtype)
+    n_other = jnp.where(is_split, n_k.at[ka].add(-moved).at[kb].set(moved),
+                        n_k.at[ka].add(n_k[kb]).at[kb].set(0.0))
+    n_split, n_merged = jnp.where(is_split, n_other, n_k), jnp.where(is_split, n_k, n_other)
+    second_other = second_anchor(jnp.where(is_split, z_split, z_merged), stats_other, n_other,
+                                 frames=a2, similar=similar)[0]
     log_second = jnp.where(is_split, second_other - logits2[a2], logits2[a2] - second_other)
-    log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat)[a1]
-                  - _first_anchor_log_probs(z_merged, data.usable, num_feat)[a1] + log_second)
+    log_anchor = (_first_anchor_log_probs(z_split, data.usable, num_feat, frames=a1, n_k=n_split)
+                  - _first_anchor_log_probs(z_merged, data.usable, num_feat, frames=a1,
+                                            n_k=n_merged)
+                  + log_second)
     log_split = (target(f_split, z_split) - target(f_merged, z_merged) + log_anchor - log_q
                  + jnp.log(jnp.maximum(n_free_merged, 1.0)))
     log_ratio = jnp.where(is_split, log_split, -log_split)
@@ -801,14 +935,18 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
             tried, accept)
 
 
-def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass):
+def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *, compact=True):
     """``config.num_split_merge`` tries in a row; returns (f, z, counts [4] = split tries,
-    split accepts, merge tries, merge accepts)."""
+    split accepts, merge tries, merge accepts). ``compact``: the proposals run on compact
+    views of the frames where they are long (:func:`compact_frame_widths`); under vmap
+    (vectorized chains) every branch of the choice would run, so the sweep turns it off."""
+    widths = compact_frame_widths(z.shape[1]) if compact else ()
 
     def body(carry, key):
         f, z, stats = carry
         f, z, stats, is_split, tried, accepted = split_merge_once(
-            key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass)
+            key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass,
+            frame_widths=widths)
         counts = jnp.stack([tried & is_split, accepted & is_split, tried & ~is_split,
                             accepted & ~is_split]).astype(jnp.int32)
         return (f, z, stats), counts

@@ -917,7 +917,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_split, k_swap = jax.random.split(k_split)
     if "split_merge" in moves and config.num_split_merge > 0:
         f, z, sm = split_merge.split_merge(k_split, f, z, data, prior1, fam, config, gamma,
-                                           kappa, mass)
+                                           kappa, mass, compact=compact)
         info = info._replace(split_tries=sm[0], split_accepts=sm[1], merge_tries=sm[2],
                              merge_accepts=sm[3])
     if run_swaps:

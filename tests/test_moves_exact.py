@@ -17,6 +17,7 @@ The last two tests are constructed cases: a spurious unique feature dies and two
 features merge.
 """
 
+import functools
 import itertools
 import math
 
@@ -570,6 +571,125 @@ def test_run_allocation_draws_its_own_exact_law(x64, anchors):
         assert pooled_chisquare(counts, np.exp(log_q).ravel()) > P_FLOOR
 
 
+def compact_problem(emission):
+    """N = 3 sequences of T = 40 frames in 3 states (a sticky chain; runs at t = 0 and one
+    frame apart in state 0, which sequence 2 never visits), D = 2, masked frames and a
+    trailing padding; states 1 and 2 are one behaviour: (config, fam, data, z)."""
+    config = {"gaussian": BPHMMConfig(num_features=3),
+              "ar2": BPHMMConfig(num_features=3, emission="ar", ar_order=2),
+              "ar_offsets": BPHMMConfig(num_features=3, emission="ar",
+                                        sequence_effects=0.5)}[emission]
+    config = config.replace(split_merge_anchor_window=2, split_merge_launch_iters=2)
+    rng = np.random.default_rng(11)
+    num_seq, num_frames = 3, 40
+    z = np.zeros((num_seq, num_frames), int)
+    for i in range(num_seq):
+        for t in range(1, num_frames):
+            z[i, t] = z[i, t - 1] if rng.random() < 0.8 else rng.integers(3)
+    z[0, :3], z[0, 3], z[0, 4:6], z[0, 6] = 0, 1, 0, 2
+    z[2] = np.where(z[2] == 0, 1, z[2])
+    y = rng.normal(size=(num_seq, num_frames, 2)) + np.where(z == 0, 2.0, -1.0)[..., None]
+    mask = rng.random((num_seq, num_frames)) > 0.1
+    mask[1, -4:] = False
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y), jnp.asarray(mask))
+    return config, fam, data, z
+
+
+@pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
+def test_compact_view_gives_the_same_split_proposal(x64, emission):
+    """On a compact view of the frames (:func:`inference.split_merge._compact_view`: the
+    merged frames and the frames before each, VAR lags included), the split proposal's
+    provisional assignments and both frame-level allocations draw the same split as on the
+    whole sequences, with the same log q, and evaluate a given split alike
+    (:func:`compact_problem`: a view row of padding only, too)."""
+    config, fam, data, z = compact_problem(emission)
+    rng = np.random.default_rng(12)
+    num_seq, num_frames = z.shape
+    merged = z == 0
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]),
+                          fam.prior(data, 1))
+    usable = np.asarray(data.usable)
+    a1 = tuple(np.argwhere(merged & usable)[1])
+    a2 = tuple(np.argwhere(merged & usable)[-2])
+    assert a1[0] != a2[0]
+    anchor_a, anchor_b = np.zeros_like(merged), np.zeros_like(merged)
+    anchor_a[a1], anchor_b[a2] = True, True
+    merged, anchor_a, anchor_b = (jnp.asarray(a) for a in (merged, anchor_a, anchor_b))
+    in_s = jnp.asarray([True, True, True])
+    order = getattr(fam.family, "order", 0)
+    keep = sm._kept_frames(merged, order)
+    # The kept frames: every merged frame and its max(order, 1) predecessors, nothing else.
+    want = np.zeros((num_seq, num_frames), bool)
+    for i, t in np.argwhere(np.asarray(merged)):
+        want[i, max(t - max(order, 1), 0):t + 1] = True
+    np.testing.assert_array_equal(np.asarray(keep), want)
+    tight = int(np.max(want.sum(1)))
+    assert tight < num_frames - 10  # the view is smaller
+
+    def proposal(view, merged, anchor_a, anchor_b, time, key, x_given, opt_given):
+        seeds, launched = sm._provisional_codes(view, fam, prior2, merged, anchor_a, anchor_b,
+                                                config, time=time)
+        frames = None if time is None else (time, num_frames)
+        drawn = sm._allocate(key, view, fam, prior2, merged, in_s, anchor_a, anchor_b, seeds,
+                             launched, False, x_given, opt_given, frames=frames)
+        given = sm._allocate(key, view, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                             launched, launched, True, x_given, opt_given)
+        return seeds, launched, drawn, given
+
+    proposal = jax.jit(proposal)
+    x_given = (jnp.asarray(rng.random((num_seq, num_frames)) < 0.5) & merged & ~anchor_a) | anchor_b
+    opt_given = jnp.asarray([2, 2, 0], jnp.int32)
+    index, view, take, back = sm._compact_view(data, keep, tight)
+    drawn_both = 0  # sequences drawn with both halves (whose part the backward pass draws)
+    for key in jax.random.split(jax.random.PRNGKey(3), 8):
+        ref = proposal(data, merged, anchor_a, anchor_b, None, key, x_given, opt_given)
+        got = proposal(view, take(merged), take(anchor_a), take(anchor_b), index, key,
+                       take(x_given), opt_given)
+        for r, g in zip(ref[:2], got[:2]):  # provisional codes at the merged frames
+            at = np.asarray(back(g))
+            np.testing.assert_array_equal(at[np.asarray(merged)],
+                                          np.asarray(r)[np.asarray(merged)])
+        for r, g in zip(ref[2:], got[2:]):  # (x, opt, log q) drawn, then evaluated
+            np.testing.assert_array_equal(np.asarray(back(g[0])), np.asarray(r[0]))
+            np.testing.assert_array_equal(np.asarray(g[1]), np.asarray(r[1]))
+            np.testing.assert_allclose(float(g[2]), float(r[2]), rtol=1e-10, atol=1e-9)
+        assert np.isfinite(float(ref[3][2]))
+        drawn_both += int(np.sum(np.asarray(ref[2][1]) == 2))
+    assert drawn_both >= 4, drawn_both
+
+
+def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
+    """split_merge_once with compact views (a width of 30 of the 40 frames: most tries fit)
+    ends every try where it ends on all frames (VAR(2), :func:`compact_problem`, a fourth
+    feature free for splits)."""
+    config, fam, data, z = compact_problem("ar2")
+    config = config.replace(num_features=4)
+    f = np.zeros((3, 4), bool)
+    for i in range(3):
+        f[i, np.unique(z[i])] = True
+    f, z = jnp.asarray(f), jnp.asarray(z, jnp.int32)
+    prior1 = fam.prior(data, 1)
+    stats = sm._partner_stats(fam, data, z, 4)
+    hyper = [jnp.asarray(v, jnp.float64) for v in (1.0, 5.0, 1.5)]
+
+    def moves(widths):
+        return jax.jit(jax.vmap(lambda key: sm.split_merge_once(
+            key, f, z, stats, data, prior1, fam, config, *hyper, frame_widths=widths)))
+
+    keys = jax.random.split(jax.random.PRNGKey(5), 256)
+    fits = np.max(np.sum(np.asarray(sm._kept_frames(z == 0, 2)), 1))
+    assert fits <= 30  # the view holds state 0's frames (the states' merges do not fit)
+    ref, got = moves(())(keys), moves((30,))(keys)
+    for r, g in zip(ref, got):  # f, z, stats, is_split, tried, accepted
+        for a, b in zip(jax.tree.leaves(r), jax.tree.leaves(g)):
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-9, atol=1e-9)
+    is_split, tried, accepted = (np.asarray(a) for a in ref[3:])
+    # Both kinds are tried, and some splits are accepted (2 to 3 in 256 tries).
+    assert np.any(tried & is_split) and np.any(tried & ~is_split)
+    assert np.any(accepted), accepted
+
+
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     # With offsets the mutation c -> 2c of the reference fails at 200 000 draws with
@@ -583,6 +703,21 @@ def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     assert p_full > P_FLOOR, (p_full, rates)
     assert p_summary > P_FLOOR, (p_summary, rates)
     assert abs(z_flow) < 4.0, (z_flow, rates)  # |N(0, 1)| > 4: probability 6e-5
+
+
+def test_split_merge_on_compact_views_leaves_posterior_invariant(x64):
+    """The move with its frame-level allocations on compact views where they fit (a view
+    width of 2 of the 3 frames: some merged states fit, some do not, so both branches run)
+    leaves the VAR(1) target invariant: the view depends on the merged state alone, which
+    both directions share."""
+    num_draws = 100_000
+    move = functools.partial(sm.split_merge_once, frame_widths=(2,))
+    p_full, p_summary, z_flow, rates = split_merge_exact("ar", num_draws, seed=2, move=move)
+    assert rates["split_accepts"] > 0.02 * num_draws, rates
+    assert rates["merge_accepts"] > 0.02 * num_draws, rates
+    assert p_full > P_FLOOR, (p_full, rates)
+    assert p_summary > P_FLOOR, (p_summary, rates)
+    assert abs(z_flow) < 4.0, (z_flow, rates)
 
 
 @pytest.mark.slow
