@@ -276,11 +276,12 @@ def _whole_stats(fam, data, merged):
 
 
 def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None,
-                       time=None):
+                       time=None, with_stats=False):
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
     the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them
     (``shared``: :func:`_shared_offsets`, when the caller has them; ``time`` [N, T]: each
-    frame's index in its sequence, when the frames are a compact view, :func:`_compact_view`)."""
+    frame's index in its sequence, when the frames are a compact view, :func:`_compact_view`).
+    ``with_stats``: also their :func:`_half_stats`, which the launch computes anyway."""
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
     # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
     # one frame alone cannot fit a VAR.
@@ -298,14 +299,19 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *,
     if shared is None:
         shared = _shared_offsets(fam, prior2, _whole_stats(fam, data, merged))
 
-    def launch(code, _):
-        seq = _half_stats(fam, data.y, data.mask, code)
+    def launch(carry, _):
+        code, seq = carry
         ll = _half_log_likelihood(fam, _half_params(fam, prior2, seq), seq, shared, data.y,
                                   data.mask)
         new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
-        return jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32), None
+        code = jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32)
+        return (code, _half_stats(fam, data.y, data.mask, code)), None
 
-    launched, _ = lax.scan(launch, seeds, None, length=config.split_merge_launch_iters)
+    seed_stats = _half_stats(fam, data.y, data.mask, seeds)
+    (launched, launch_stats), _ = lax.scan(launch, (seeds, seed_stats), None,
+                                           length=config.split_merge_launch_iters)
+    if with_stats:
+        return seeds, launched, seed_stats, launch_stats
     return seeds, launched
 
 
@@ -839,10 +845,9 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
         # One pass over the frames for each set of statistics, shared by both allocations.
         whole = _whole_stats(fam, view, merged)
         shared = _shared_offsets(fam, prior2, whole)
-        seeds, launched = _provisional_codes(view, fam, prior2, merged, anchor_a, anchor_b,
-                                             config, shared=shared, time=time)
-        seed_stats, launch_stats = (_half_stats(fam, view.y, view.mask, c)
-                                    for c in (seeds, launched))
+        seeds, launched, seed_stats, launch_stats = _provisional_codes(
+            view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, time=time,
+            with_stats=True)
         first = jnp.where(use_launch, launched, seeds)
         second = jnp.where(use_launch, seeds, launched)
         x, opt, log_q1 = _allocate(

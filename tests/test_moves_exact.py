@@ -628,14 +628,19 @@ def test_compact_view_gives_the_same_split_proposal(x64, emission):
     assert tight < num_frames - 10  # the view is smaller
 
     def proposal(view, merged, anchor_a, anchor_b, time, key, x_given, opt_given):
-        seeds, launched = sm._provisional_codes(view, fam, prior2, merged, anchor_a, anchor_b,
-                                                config, time=time)
+        seeds, launched, *stats = sm._provisional_codes(
+            view, fam, prior2, merged, anchor_a, anchor_b, config, time=time, with_stats=True)
+        # The statistics the launch hands over are those of its codes.
+        drift = jnp.max(jnp.stack([
+            jnp.max(jnp.abs(a - b)) for codes, st in zip((seeds, launched), stats)
+            for a, b in zip(jax.tree.leaves(st),
+                            jax.tree.leaves(sm._half_stats(fam, view.y, view.mask, codes)))]))
         frames = None if time is None else (time, num_frames)
         drawn = sm._allocate(key, view, fam, prior2, merged, in_s, anchor_a, anchor_b, seeds,
                              launched, False, x_given, opt_given, frames=frames)
         given = sm._allocate(key, view, fam, prior2, merged, in_s, anchor_a, anchor_b,
                              launched, launched, True, x_given, opt_given)
-        return seeds, launched, drawn, given
+        return seeds, launched, drawn, given, drift
 
     proposal = jax.jit(proposal)
     x_given = (jnp.asarray(rng.random((num_seq, num_frames)) < 0.5) & merged & ~anchor_a) | anchor_b
@@ -650,11 +655,12 @@ def test_compact_view_gives_the_same_split_proposal(x64, emission):
             at = np.asarray(back(g))
             np.testing.assert_array_equal(at[np.asarray(merged)],
                                           np.asarray(r)[np.asarray(merged)])
-        for r, g in zip(ref[2:], got[2:]):  # (x, opt, log q) drawn, then evaluated
+        for r, g in zip(ref[2:4], got[2:4]):  # (x, opt, log q) drawn, then evaluated
             np.testing.assert_array_equal(np.asarray(back(g[0])), np.asarray(r[0]))
             np.testing.assert_array_equal(np.asarray(g[1]), np.asarray(r[1]))
             np.testing.assert_allclose(float(g[2]), float(r[2]), rtol=1e-10, atol=1e-9)
         assert np.isfinite(float(ref[3][2]))
+        assert float(ref[4]) == 0.0 and float(got[4]) == 0.0
         drawn_both += int(np.sum(np.asarray(ref[2][1]) == 2))
     assert drawn_both >= 4, drawn_both
 
