@@ -622,8 +622,8 @@ def _allocate_runs(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, max
 
 
 # Compact views of the frames (split_merge_once): widths T // d for these d, where at least
-# MIN_COMPACT_FRAMES (each width compiles the proposal once more, and short sequences gain
-# little).
+# MIN_COMPACT_FRAMES (each width compiles the proposal once more: the sweep's compile at
+# 4 x 14000 went from 25 to 36 s with the three; short sequences gain little).
 COMPACT_FRAME_DIVISORS = (8, 4, 2)
 MIN_COMPACT_FRAMES = 512
 

@@ -684,8 +684,11 @@ def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
             key, f, z, stats, data, prior1, fam, config, *hyper, frame_widths=widths)))
 
     keys = jax.random.split(jax.random.PRNGKey(5), 256)
-    fits = np.max(np.sum(np.asarray(sm._kept_frames(z == 0, 2)), 1))
-    assert fits <= 30  # the view holds state 0's frames (the states' merges do not fit)
+    def width_needed(merged):
+        return np.max(np.sum(np.asarray(sm._kept_frames(merged, 2)), 1))
+
+    # A split of state 0 runs on the view, a merge of states 1 and 2 on all frames.
+    assert width_needed(z == 0) <= 30 < width_needed(z >= 1)
     ref, got = moves(())(keys), moves((30,))(keys)
     for r, g in zip(ref, got):  # f, z, stats, is_split, tried, accepted
         for a, b in zip(jax.tree.leaves(r), jax.tree.leaves(g)):
