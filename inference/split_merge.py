@@ -622,10 +622,12 @@ def _allocate_runs(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, max
 
 
 # Compact views of the frames (split_merge_once): widths T // d for these d, where at least
-# MIN_COMPACT_FRAMES (each width compiles the proposal once more: the sweep's compile at
-# 4 x 14000 went from 25 to 36 s with the three; short sequences gain little).
+# MIN_COMPACT_FRAMES. Each width compiles the proposal once more (the sweep's compile at
+# 4 x 14000 went from 25 to 36 s with the three) and its buffers add to the peak memory
+# (2.0 -> 2.3 GB at 4 x 100 000, where the sweep is 1.2x faster); at 128 x 2000 a view of
+# 1000 frames gained nothing (some sequence of 128 nearly always needs more).
 COMPACT_FRAME_DIVISORS = (8, 4, 2)
-MIN_COMPACT_FRAMES = 512
+MIN_COMPACT_FRAMES = 1024
 
 
 def compact_frame_widths(num_frames):
