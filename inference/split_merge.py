@@ -688,13 +688,10 @@ def _first_anchor_log_probs(z, usable, num_feat, frames=None, n_k=None):
     if n_k is None:
         n_k = _state_sizes(z, usable, num_feat, jnp.float32)
     num_used = jnp.sum(n_k > 0)
-    if frames is not None:
-        zf, u_at = zf[frames], u[frames]
-    else:
-        u_at = u
+    at = (lambda a: a) if frames is None else (lambda a: a[frames])
     lp = jnp.logaddexp(jnp.log(0.5) - jnp.log(jnp.sum(u)),
-                       jnp.log(0.5) - jnp.log(num_used) - jnp.log(jnp.maximum(n_k[zf], 1.0)))
-    return jnp.where(u_at, lp, -jnp.inf)
+                       jnp.log(0.5) - jnp.log(num_used) - jnp.log(jnp.maximum(n_k[at(zf)], 1.0)))
+    return jnp.where(at(u), lp, -jnp.inf)
 
 
 def _partner_stats(fam, data, z, num):
@@ -751,8 +748,7 @@ def _second_anchor_log_probs(a1, z, data, partner, *, frames=None, similar=None,
     dim = data.y.shape[-1]
     usable = data.usable.reshape(-1)
     zf = z.reshape(-1)
-    index = jnp.arange(usable.size)
-    ok = usable & (index != a1)
+    ok = usable & (jnp.arange(usable.size) != a1)
     num_ok = jnp.sum(ok)
     if similar is None:
         y = data.y.reshape(-1, dim)
@@ -765,11 +761,11 @@ def _second_anchor_log_probs(a1, z, data, partner, *, frames=None, similar=None,
         n_k = _state_sizes(z, data.usable, partner.shape[0], dtype)
     num_same = n_k[zf[a1]] - 1.0  # the other frames of anchor 1's state (anchor 1 is usable)
     has_partner = jnp.any(jnp.isfinite(partner))
-    at = index if frames is None else frames
-    ok_at, z_at = ok[at], zf[at]
-    parts = [jnp.where(ok_at, -jnp.log(num_ok.astype(dtype)), -jnp.inf), similar[at],
+    at = (lambda a: a) if frames is None else (lambda a: a[frames])
+    ok_at, z_at = at(ok), at(zf)
+    parts = [jnp.where(ok_at, -jnp.log(num_ok.astype(dtype)), -jnp.inf), at(similar),
              jnp.where(ok_at & (z_at == zf[a1]), -jnp.log(num_same), -jnp.inf),
-             jnp.where(usable[at] & has_partner,
+             jnp.where(at(usable) & has_partner,
                        partner[z_at] - jnp.log(jnp.maximum(n_k[z_at], 1.0)), -jnp.inf)]
     # An empty part (anchor 1 alone in its state, or no other state used) leaves the others.
     num_parts = 2.0 + (num_same > 0) + has_partner
