@@ -660,9 +660,8 @@ def _compact_view(data, keep, width):
     index = jax.vmap(lambda c: jnp.searchsorted(c, jnp.arange(1, width + 1, dtype=c.dtype)))(
         filled).astype(jnp.int32)
 
-    def take(a):
-        pad = jnp.zeros((num_seq, 1) + a.shape[2:], a.dtype)
-        return jnp.concatenate([a, pad], 1)[rows, index]
+    def take(a):  # padding (index T) reads zeros, without a padded copy of the frames
+        return a.at[rows, index].get(mode="fill", fill_value=0)
 
     def back(x):
         at = jnp.take_along_axis(x, jnp.clip(filled - 1, 0, width - 1), axis=1)
