@@ -20,7 +20,7 @@ from scipy import stats as sps
 from scipy.special import multigammaln
 
 from models import emissions as em
-from models.emissions.wishart import weighted_sums
+from models.emissions.wishart import label_weighted_sums, weighted_sums
 
 NUM_DRAWS = 20_000
 NUM_SE = 5.0
@@ -621,3 +621,27 @@ def test_weighted_sums_match_einsum_and_skip_empty_states():
     assert np.all(np.asarray(got[1]) == 0.0)
     batched = jax.vmap(lambda w, a, b: weighted_sums(w[None], a[None], b[None]))(w, a, b)
     np.testing.assert_allclose(batched.sum(0), want, rtol=1e-5, atol=1e-5)
+
+
+def test_label_weighted_sums_are_the_one_hot_weighted_sums():
+    """The labelled form gives bit for bit the sums of :func:`weighted_sums` with one-hot
+    weights (the families' statistics, and so the chains, do not change): labels outside
+    0..K-1 and frames of weight 0 count nowhere, an unused state gets exact zeros; also under
+    vmap."""
+    rng = np.random.default_rng(1)
+    num_states = 5
+    a = jnp.asarray(rng.standard_normal((2, 60, 3)), jnp.float32)
+    b = jnp.asarray(rng.standard_normal((2, 60, 4)), jnp.float32)
+    z = jnp.asarray(rng.choice([0, 1, 3, 4], size=(2, 60)), jnp.int32)  # state 2 unused
+    z = z.at[0, :4].set(-1).at[1, -3:].set(num_states)  # out of range
+    weight = jnp.asarray(rng.random((2, 60)) < 0.8, jnp.float32)
+    weight = weight.at[1].set(jnp.where(z[1] == 4, 0.0, weight[1]))
+    weight = weight.at[0].set(jnp.where(z[0] == 4, 0.0, weight[0]))  # state 4: no weight
+    one_hot = jax.nn.one_hot(z, num_states, dtype=jnp.float32) * weight[..., None]
+    got = label_weighted_sums(z, weight, num_states, [(a, b), (b, b)])
+    for sums, (p, q) in zip(got, [(a, b), (b, b)]):
+        np.testing.assert_array_equal(np.asarray(sums), np.asarray(weighted_sums(one_hot, p, q)))
+        assert np.all(np.asarray(sums[2]) == 0.0) and np.all(np.asarray(sums[4]) == 0.0)
+    batched = jax.vmap(lambda z, w, p, q: label_weighted_sums(
+        z[None], w[None], num_states, [(p[None], q[None])])[0])(z, weight, a, b)
+    np.testing.assert_allclose(batched.sum(0), np.asarray(got[0]), rtol=1e-5, atol=1e-5)

@@ -33,7 +33,7 @@ from models.emissions.wishart import (
     mvn_logpdf_resid,
     outer,
     sym,
-    weighted_sums,
+    label_weighted_sums,
 )
 from models.validation import check_finite, check_int
 
@@ -158,7 +158,8 @@ def _stats(y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
     w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * mask[..., None]  # [N, T, K]
     count = jnp.sum(w, axis=(0, 1))
     sum_y = jnp.einsum("ntk,ntd->kd", w, y, precision=HIGHEST)
-    return GaussianStats(count, sum_y, weighted_sums(w, y, y))
+    (sum_yy,) = label_weighted_sums(z, mask.astype(y.dtype), num_states, [(y, y)])
+    return GaussianStats(count, sum_y, sum_yy)
 
 
 @jax.jit

@@ -43,7 +43,7 @@ from models.emissions.wishart import (
     mvn_logpdf_resid,
     swap,
     sym,
-    weighted_sums,
+    label_weighted_sums,
 )
 from models.validation import check_finite, check_int
 
@@ -222,8 +222,9 @@ def _stats(y: Array, mask: Array, z: Array, num_states: int, order: int, bias: b
     usable = _ar_mask(mask, order)
     w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * usable[..., None]
     count = jnp.sum(w, axis=(0, 1))
-    return ARStats(count, weighted_sums(w, x, x), weighted_sums(w, y, x),
-                   weighted_sums(w, y, y))
+    sum_xx, sum_yx, sum_yy = label_weighted_sums(z, usable.astype(y.dtype), num_states,
+                                                 [(x, x), (y, x), (y, y)])
+    return ARStats(count, sum_xx, sum_yx, sum_yy)
 
 
 @jax.jit

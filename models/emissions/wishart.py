@@ -12,6 +12,7 @@ Names without an underscore here are shared with :mod:`models.emissions.gaussian
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -198,6 +199,34 @@ def weighted_sums(w: Array, a: Array, b: Array) -> Array:
                         lambda: jnp.zeros((i, j), jnp.result_type(a, b, wk)))
 
     return lax.map(one_state, w.reshape(-1, k).T)
+
+
+def label_weighted_sums(z: Array, weight: Array, num_states: int,
+                        pairs: Sequence[tuple[Array, Array]]) -> tuple[Array, ...]:
+    """For each (a, b) in pairs, ``sum_{n,t: z[n,t] = k} weight[n,t] a[n,t,i] b[n,t,j]`` ->
+    [K, I, J]: :func:`weighted_sums` with the one-hot weights of labels z (outside 0..K-1:
+    none), the same GEMMs and so the same numbers.
+
+    Each state's weights are built from z inside the map, and a state without weight skips
+    every pair's GEMM on one check: no [N*T, K] one-hot is transposed, and the L - K_used
+    unused states of the sampler cost a cond each (about half of the sums' time at L = 20).
+    """
+    z, weight = z.reshape(-1), weight.reshape(-1)
+    flat = [(a.reshape(-1, a.shape[-1]), b.reshape(-1, b.shape[-1])) for a, b in pairs]
+    dtype = jnp.result_type(weight, *[x for ab in flat for x in ab])
+    in_range = (z >= 0) & (z < num_states)
+    occupied = jnp.zeros(num_states + 1, bool).at[jnp.where(in_range, z, num_states)].max(
+        weight != 0)[:num_states]
+
+    def one_state(inp):
+        k, has = inp
+        wk = jnp.where(z == k, weight, 0).astype(dtype)
+        return lax.cond(
+            has, lambda: tuple(jnp.matmul(swap(a * wk[:, None]), b, precision=HIGHEST)
+                               for a, b in flat),
+            lambda: tuple(jnp.zeros((a.shape[-1], b.shape[-1]), dtype) for a, b in flat))
+
+    return lax.map(one_state, (jnp.arange(num_states, dtype=z.dtype), occupied))
 
 
 # --------------------------------------------------------------------------------------------
