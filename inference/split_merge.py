@@ -80,10 +80,13 @@ def _pair_code(z, ka, kb):
     return jnp.where(z == ka, 0, jnp.where(z == kb, 1, 2)).astype(jnp.int32)
 
 
-def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass):
+def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass, *,
+                              stats=None):
     """The terms of ``log p(F, z | y, hyperparameters)`` that a move on features ka and kb
     can change: their feature patterns, every sequence's transitions, and their frames'
-    marginal likelihood (the other features' frames are left alone by the move)."""
+    marginal likelihood (the other features' frames are left alone by the move).
+    ``stats``: the two states' :func:`_partner_stats` under z (``[2, ...]``, with sequence
+    offsets ``[N, 2, ...]``), when the caller has them; else one pass over the frames."""
     num_seq, num_feat = f.shape
     dtype = prior2.dof.dtype
     # Transitions over every frame, trailing padding included: the move relabels the states
@@ -92,7 +95,12 @@ def collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, gamma, kappa, ibp
     trans = jnp.sum(transition_log_marginal(counts, f, gamma, kappa))
     m = jnp.sum(f[:, jnp.stack([ka, kb])], 0)
     feat = jnp.sum(feature_log_marginal(m, num_seq, ibp_mass, num_feat))
-    stats, log_norm = fam.state_stats(data.y, data.mask, _pair_code(z, ka, kb), 2)
+    if stats is None:
+        stats, log_norm = fam.state_stats(data.y, data.mask, _pair_code(z, ka, kb), 2)
+    elif fam.concentration is not None:
+        stats, log_norm = fam.family.offset_stats(stats, fam.concentration)
+    else:
+        log_norm = None
     emis = jnp.sum(fam.log_marginal(prior2, fam.posterior(prior2, stats)))
     if log_norm is not None:  # sequence offsets integrated out
         emis = emis + jnp.sum(log_norm)
@@ -327,7 +335,8 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
     :func:`_shared_offsets`) when the caller has them; frames: on a compact view
     (:func:`_compact_view`), its index [N, T] of each frame in its sequence and the
     sequences' length.
-    Returns (x [N, T] True = second half, opt [N], log q).
+    Returns (x [N, T] True = second half, opt [N], log q, the per-sequence statistics
+    ``[N, 2, ...]`` of x's two halves, :func:`_half_stats`).
     """
     num_seq, num_frames = merged.shape
     dtype = prior2.dof.dtype
@@ -394,11 +403,11 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
                 log_q + jnp.where(in_s[s], lq, 0.0)), (x_s, opt_s)
 
     zero_stats = jax.tree.map(jnp.zeros_like, provisional)
-    (_, _, log_q), (xs, opts) = lax.scan(
+    (allocated, _, log_q), (xs, opts) = lax.scan(
         visit, (zero_stats, jnp.zeros(num_seq, bool), jnp.zeros((), dtype)), (order, keys))
     x = jnp.zeros((num_seq, num_frames), bool).at[order].set(xs)
     opt = jnp.zeros(num_seq, jnp.int32).at[order].set(opts)
-    return x, opt, log_q
+    return x, opt, log_q, allocated
 
 
 # The run allocation's constants: the probability that a run (of two frames or more) is cut
@@ -837,8 +846,9 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     opt_given = jnp.where(is_split, opt_runs, opt_now)
 
     def allocations(view, merged, anchor_a, anchor_b, x_given, time=None):
-        """(x, opt, log q of both frame-level allocations) on a view of the frames (``time``:
-        a compact view's index of each frame in its sequence)."""
+        """(x, opt, log q of both frame-level allocations, the per-sequence statistics of x's
+        halves) on a view of the frames (``time``: a compact view's index of each frame in
+        its sequence)."""
         # One pass over the frames for each set of statistics, shared by both allocations.
         whole = _whole_stats(fam, view, merged)
         shared = _shared_offsets(fam, prior2, whole)
@@ -847,15 +857,16 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
             with_stats=True)
         first = jnp.where(use_launch, launched, seeds)
         second = jnp.where(use_launch, seeds, launched)
-        x, opt, log_q1 = _allocate(
+        x, opt, log_q1, halves = _allocate(
             k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, first, launched,
             ~is_split | use_runs, x_given, opt_given,
             inputs=(pick(launch_stats, seed_stats), launch_stats, whole, shared),
             frames=None if time is None else (time, num_frames))
-        _, _, log_q2 = _allocate(
+        log_q2 = _allocate(
             k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, second, launched,
-            True, x, opt, inputs=(pick(seed_stats, launch_stats), launch_stats, whole, shared))
-        return x, opt, log_q1, log_q2
+            True, x, opt, inputs=(pick(seed_stats, launch_stats), launch_stats, whole,
+                                  shared))[2]
+        return x, opt, log_q1, log_q2, halves
 
     def full():
         return allocations(data, merged, anchor_a, anchor_b, x_given)
@@ -874,9 +885,10 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
             return branch
 
         which = jnp.searchsorted(jnp.asarray(frame_widths), jnp.max(jnp.sum(keep, 1)))
-        x, opt, log_q1, log_q2 = lax.switch(which, [compact(w) for w in frame_widths] + [full])
+        x, opt, log_q1, log_q2, halves = lax.switch(
+            which, [compact(w) for w in frame_widths] + [full])
     else:
-        x, opt, log_q1, log_q2 = full()
+        x, opt, log_q1, log_q2, halves = full()
     log_q = jnp.logaddexp(log_q1, log_q2)
     if max_runs:
         # The run allocation's own probability of the split: what it returned, unless a
@@ -890,22 +902,11 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
                .at[:, kb].set(in_s & (opt != 0)))
     z_split = jnp.where(merged & x, kb, z_merged)
 
-    def target(fc, zc):
-        return collapsed_pair_log_target(fc, zc, ka, kb, data, prior2, fam, gamma, kappa,
-                                         ibp_mass)
-
-    # Both anchors' laws depend on the state, so their probability under each configuration
-    # enters the ratio; the current z is one of the two, so the second anchor's law needs one
-    # more evaluation, at the other.
     # The other configuration's statistics from the current ones: a merge pools kb into ka,
-    # a split moves its second part (one pass over the frames for one state, made only on a
-    # split: a merge does not read it) from ka to kb.
-    def second_part():
-        return _partner_stats(fam, data, jnp.where(merged & x, 0, 1), 1)
-
-    part = lax.cond(is_split, second_part, lambda: jax.tree.map(
-        lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(second_part)))
+    # a split moves its second part from ka to kb (the statistics of the part are those the
+    # allocation summed, pooled over the sequences unless the offsets need them per sequence).
     axis = _state_axis(fam)
+    part = jax.tree.map(lambda a: a[:, 1:] if axis else jnp.sum(a[:, 1:], 0), halves)
 
     def other(a, p):
         a, p = jnp.moveaxis(a, axis, 0), jnp.moveaxis(p, axis, 0)[0]
@@ -919,6 +920,9 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     n_other = jnp.where(is_split, n_k.at[ka].add(-moved).at[kb].set(moved),
                         n_k.at[ka].add(n_k[kb]).at[kb].set(0.0))
     n_split, n_merged = jnp.where(is_split, n_other, n_k), jnp.where(is_split, n_k, n_other)
+    # Both anchors' laws depend on the state, so their probability under each configuration
+    # enters the ratio; the current z is one of the two, so the second anchor's law needs one
+    # more evaluation, at the other.
     second_other = second_anchor(jnp.where(is_split, z_split, z_merged), stats_other, n_other,
                                  frames=a2, similar=similar)[0]
     log_second = jnp.where(is_split, second_other - logits2[a2], logits2[a2] - second_other)
@@ -926,7 +930,18 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
                   - _first_anchor_log_probs(z_merged, data.usable, num_feat, frames=a1,
                                             n_k=n_merged)
                   + log_second)
-    log_split = (target(f_split, z_split) - target(f_merged, z_merged) + log_anchor - log_q
+    pair = jnp.stack([ka, kb])
+
+    def target(fc, zc, stats_c):  # from the two states' statistics: no pass over the frames
+        return collapsed_pair_log_target(
+            fc, zc, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass,
+            stats=jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), stats_c))
+
+    stats_split, stats_merged = (
+        jax.tree.map(lambda a, b: jnp.where(is_split, a, b), stats_other, stats),
+        jax.tree.map(lambda a, b: jnp.where(is_split, a, b), stats, stats_other))
+    log_split = (target(f_split, z_split, stats_split) - target(f_merged, z_merged, stats_merged)
+                 + log_anchor - log_q
                  + jnp.log(jnp.maximum(n_free_merged, 1.0)))
     log_ratio = jnp.where(is_split, log_split, -log_split)
     accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
@@ -937,11 +952,14 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
             tried, accept)
 
 
-def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *, compact=True):
+def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *, compact=True,
+                with_stats=False):
     """``config.num_split_merge`` tries in a row; returns (f, z, counts [4] = split tries,
-    split accepts, merge tries, merge accepts). ``compact``: the proposals run on compact
-    views of the frames where they are long (:func:`compact_frame_widths`); under vmap
-    (vectorized chains) every branch of the choice would run, so the sweep turns it off."""
+    split accepts, merge tries, merge accepts), and with ``with_stats`` the
+    :func:`_partner_stats` of the final z, which the tries carry (the sweep's conjugate
+    draws read them). ``compact``: the proposals run on compact views of the frames where
+    they are long (:func:`compact_frame_widths`); under vmap (vectorized chains) every branch
+    of the choice would run, so the sweep turns it off."""
     widths = compact_frame_widths(z.shape[1]) if compact else ()
 
     def body(carry, key):
@@ -955,8 +973,10 @@ def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *,
 
     # The states' statistics are computed once and carried (each try updates them).
     stats = _partner_stats(fam, data, z, f.shape[1])
-    (f, z, _), counts = lax.scan(body, (f, z, stats),
-                                 jax.random.split(key, config.num_split_merge))
+    (f, z, stats), counts = lax.scan(body, (f, z, stats),
+                                     jax.random.split(key, config.num_split_merge))
+    if with_stats:
+        return f, z, jnp.sum(counts, 0), stats
     return f, z, jnp.sum(counts, 0)
 
 

@@ -205,12 +205,14 @@ class EmissionFamily:
             return self.family.offset_log_likelihood(emission.params, emission.offsets, y, mask)
         return self.family.log_likelihood(emission, y, mask)
 
-    def draw_emission(self, key, prior, data, z, num, *, seq=None):
+    def draw_emission(self, key, prior, data, z, num, *, seq=None, stats=None):
         """Every state's parameters (and offsets) from their conditional given z (``seq``:
-        the per-sequence statistics of z, when the caller has them)."""
+        the per-sequence statistics of z, ``stats``: without offsets its statistics, when the
+        caller has them)."""
         c = self.concentration
         if c is None:
-            stats = self.family.stats(data.y, data.mask, z, num)
+            if stats is None:
+                stats = self.family.stats(data.y, data.mask, z, num)
             return self.family.sample(key, self.family.posterior(prior, stats))
         # Split, not fold_in(key, 1): that is the key sample() draws the means with.
         key, key_offsets = jax.random.split(key)
@@ -915,19 +917,25 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     run_swaps = "swaps" in moves and config.swap_tries(f.shape[0]) > 0
     if run_swaps:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
         k_split, k_swap = jax.random.split(k_split)
+    z_stats = None  # the statistics of z (split_merge._partner_stats), when a move has them
     if "split_merge" in moves and config.num_split_merge > 0:
-        f, z, sm = split_merge.split_merge(k_split, f, z, data, prior1, fam, config, gamma,
-                                           kappa, mass, compact=compact)
+        f, z, sm, z_stats = split_merge.split_merge(k_split, f, z, data, prior1, fam, config,
+                                                    gamma, kappa, mass, compact=compact,
+                                                    with_stats=True)
         info = info._replace(split_tries=sm[0], split_accepts=sm[1], merge_tries=sm[2],
                              merge_accepts=sm[3])
     if run_swaps:
         f, z, sw_counts = split_merge.swaps(k_swap, f, z, data, prior1, fam, config, gamma,
                                             kappa, mass)
+        z_stats = None
         info = info._replace(swap_tries=sw_counts[0], swap_accepts=sw_counts[1])
     counts = transition_counts(z, data.extent, num_feat, dtype)
     prior_all = fam.prior(data, num_feat)
     # z is final from here on: steps 5 and 6 share its per-sequence statistics.
-    seq = fam.family.sequence_stats(data.y, data.mask, z, num_feat) if has_offsets else None
+    seq = None
+    if has_offsets:
+        seq = (fam.family.sequence_stats(data.y, data.mask, z, num_feat) if z_stats is None
+               else z_stats)
     if "hyper" in moves and config.num_hyper_steps > 0:
         if has_offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
             k_hyper, k_conc = jax.random.split(k_hyper)
@@ -948,7 +956,8 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_draws, [shape_g, shape_s, shape_a, shape_b,
                   jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
     eta = eta_from_log_gammas(f, log_g, log_s)
-    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, seq=seq)
+    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, seq=seq,
+                               stats=None if has_offsets else z_stats)
     omega = omega_from_log_gammas(log_x, log_y)
     if config.resample_ibp_mass:
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)

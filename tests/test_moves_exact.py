@@ -699,6 +699,51 @@ def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
     assert np.any(accepted), accepted
 
 
+@pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
+def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
+    """The move scores both configurations from statistics it carries (the current ones, and
+    the other configuration's by adding or moving the allocated part, summed on a compact
+    view): after every try, accepted splits and merges included, they are those of a pass
+    over the new z, also after several tries in a row (what the sweep's conjugate draws
+    read); and the pair target from statistics is the one from a pass."""
+    config, fam, data, z = compact_problem(emission)
+    config = config.replace(num_features=5)
+    # States 0 and 2 joined (a split to make), state 1 of sequence 1 apart (a merge).
+    z = np.where((z == 1) & (np.arange(3) == 1)[:, None], 3, np.where(z == 2, 0, z))
+    f = np.zeros((3, 5), bool)
+    for i in range(3):
+        f[i, np.unique(z[i])] = True
+    f, z = jnp.asarray(f), jnp.asarray(z, jnp.int32)
+    prior1 = fam.prior(data, 1)
+    stats = sm._partner_stats(fam, data, z, 5)
+    hyper = [jnp.asarray(v, jnp.float64) for v in (1.0, 5.0, 1.5)]
+    out = jax.jit(jax.vmap(lambda key: sm.split_merge_once(
+        key, f, z, stats, data, prior1, fam, config, *hyper, frame_widths=(30,))))(
+        jax.random.split(jax.random.PRNGKey(6), 256))
+    fresh = jax.jit(jax.vmap(lambda z: sm._partner_stats(fam, data, z, 5)))(out[1])
+    for a, b in zip(jax.tree.leaves(out[2]), jax.tree.leaves(fresh)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-9)
+    is_split, accepted = np.asarray(out[3]), np.asarray(out[5])
+    assert np.any(accepted & is_split) and np.any(accepted & ~is_split), (is_split, accepted)
+    # Several tries in a row hand the sweep the statistics of their last z.
+    run = jax.jit(lambda key: sm.split_merge(key, f, z, data, prior1, fam,
+                                             config.replace(num_split_merge=6), *hyper,
+                                             with_stats=True))
+    for key in jax.random.split(jax.random.PRNGKey(7), 4):
+        _, z_run, _, carried = run(key)
+        for a, b in zip(jax.tree.leaves(carried),
+                        jax.tree.leaves(sm._partner_stats(fam, data, z_run, 5))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-9)
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    axis = sm._state_axis(fam)
+    for ka, kb in [(0, 1), (1, 3), (2, 4)]:
+        pick = jnp.asarray([ka, kb])
+        pair = jax.tree.map(lambda a, pick=pick: jnp.take(a, pick, axis=axis), stats)
+        got = sm.collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, *hyper, stats=pair)
+        want = sm.collapsed_pair_log_target(f, z, ka, kb, data, prior2, fam, *hyper)
+        np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
+
+
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     # With offsets the mutation c -> 2c of the reference fails at 200 000 draws with

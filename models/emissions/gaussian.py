@@ -28,12 +28,12 @@ from models.emissions.wishart import (
     check_z,
     inv_wishart_draw,
     inv_wishart_logpdf,
+    label_weighted_sums,
     log_marginal_iw_part,
     logdet_chol,
     mvn_logpdf_resid,
     outer,
     sym,
-    label_weighted_sums,
 )
 from models.validation import check_finite, check_int
 

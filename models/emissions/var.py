@@ -38,12 +38,12 @@ from models.emissions.wishart import (
     float_dtype,
     inv_wishart_draw,
     inv_wishart_logpdf,
+    label_weighted_sums,
     log_marginal_iw_part,
     logdet_chol,
     mvn_logpdf_resid,
     swap,
     sym,
-    label_weighted_sums,
 )
 from models.validation import check_finite, check_int
 
