@@ -74,6 +74,15 @@ def _tree_sum0(tree):
     return jax.tree.map(lambda a: jnp.sum(a, 0), tree)
 
 
+def _categorical(key, logits):
+    """``jax.random.categorical(key, logits)`` for 1-D logits, the same draw (the same Gumbel
+    noise, the first maximal index) by a max and a masked min: XLA:CPU fuses the noise into
+    the argmax's two-operand reduce, a scalar loop (2.0 -> 0.85 ms over 56 000 frames)."""
+    noisy = jax.random.gumbel(key, logits.shape, logits.dtype) + logits
+    index = jnp.arange(noisy.size, dtype=jnp.int32)
+    return jnp.min(jnp.where(noisy == jnp.max(noisy), index, noisy.size))
+
+
 def _pair_code(z, ka, kb):
     """0 where z == ka, 1 where z == kb, 2 elsewhere: out of range of the two states'
     statistics, so those frames get no weight and no third state's sums are computed."""
@@ -792,8 +801,7 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
     k_a1, k_a2, k_slot, k_mix, k_alloc, k_acc = jax.random.split(key, 6)
     num_feat = f.shape[1]
     n_k = _state_sizes(z, data.usable, num_feat, dtype)
-    a1 = jax.random.categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat,
-                                                              n_k=n_k)).astype(jnp.int32)
+    a1 = _categorical(k_a1, _first_anchor_log_probs(z, data.usable, num_feat, n_k=n_k))
     prior_all = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (num_feat,) + a.shape[1:]),
                              prior1)
     flat = z.reshape(-1)
@@ -804,7 +812,7 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
         return _second_anchor_log_probs(a1, zc, data, partner, n_k=n_c, **at)
 
     logits2, have_pair, similar = second_anchor(z, stats, n_k)
-    a2 = jax.random.categorical(k_a2, logits2).astype(jnp.int32)
+    a2 = _categorical(k_a2, logits2)
     kb_now = flat[a2]
     is_split = ka == kb_now
     free = ~jnp.any(f, 0)

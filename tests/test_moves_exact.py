@@ -699,6 +699,21 @@ def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
     assert np.any(accepted), accepted
 
 
+def test_anchor_draws_are_jax_categorical_draws():
+    """The anchors' categorical (a max and a masked min over the Gumbel-perturbed logits)
+    draws what ``jax.random.categorical`` draws, key by key: frames of probability 0, a
+    law of one frame, and none at all (index 0, as the argmax gives)."""
+    rng = np.random.default_rng(2)
+    logits = jnp.asarray(rng.standard_normal(5000), jnp.float32).at[::3].set(-jnp.inf)
+    one = jnp.full(50, -jnp.inf).at[17].set(0.0)
+    keys = jax.random.split(jax.random.PRNGKey(8), 300)
+    for law in (logits, one, jnp.full(50, -jnp.inf)):
+        got = jax.vmap(lambda k, law=law: sm._categorical(k, law))(keys)
+        want = jax.vmap(lambda k, law=law: jax.random.categorical(k, law))(keys)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert np.all(np.asarray(got) == 0)  # the last law: no frame at all
+
+
 @pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
 def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
     """The move scores both configurations from statistics it carries (the current ones, and
