@@ -712,7 +712,8 @@ def _first_anchor_log_probs(z, usable, num_feat, frames=None, n_k=None):
 
 
 def _partner_stats(fam, data, z, num):
-    """The statistics the partner law scores, for ``num`` states under z: the plain conjugate
+    """The statistics of ``num`` states under z that the tries carry (the partner law, both
+    configurations' targets and the sweep's conjugate draws read them): the plain conjugate
     ones ``[num, ...]``, or with sequence offsets the per-sequence ones ``[N, num, ...]`` (so
     the offsets are integrated out, as in the target: two states of one behaviour at two
     drivers' postures pool well only so)."""
