@@ -596,6 +596,18 @@ def compact_problem(emission):
     return config, fam, data, z
 
 
+def split_merge_inputs(fam, data, z, num_features):
+    """(f with each sequence's states switched on, z, prior1, the states' statistics, the
+    hyperparameters gamma, kappa, ibp_mass) for split_merge_once on a problem's z."""
+    f = np.zeros((z.shape[0], num_features), bool)
+    for i in range(z.shape[0]):
+        f[i, np.unique(z[i])] = True
+    f, z = jnp.asarray(f), jnp.asarray(z, jnp.int32)
+    stats = sm._partner_stats(fam, data, z, num_features)
+    hyper = [jnp.asarray(v, jnp.float64) for v in (1.0, 5.0, 1.5)]
+    return f, z, fam.prior(data, 1), stats, hyper
+
+
 @pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
 def test_compact_view_gives_the_same_split_proposal(x64, emission):
     """On a compact view of the frames (:func:`inference.split_merge._compact_view`: the
@@ -671,13 +683,7 @@ def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
     feature free for splits)."""
     config, fam, data, z = compact_problem("ar2")
     config = config.replace(num_features=4)
-    f = np.zeros((3, 4), bool)
-    for i in range(3):
-        f[i, np.unique(z[i])] = True
-    f, z = jnp.asarray(f), jnp.asarray(z, jnp.int32)
-    prior1 = fam.prior(data, 1)
-    stats = sm._partner_stats(fam, data, z, 4)
-    hyper = [jnp.asarray(v, jnp.float64) for v in (1.0, 5.0, 1.5)]
+    f, z, prior1, stats, hyper = split_merge_inputs(fam, data, z, 4)
 
     def moves(widths):
         return jax.jit(jax.vmap(lambda key: sm.split_merge_once(
@@ -725,13 +731,7 @@ def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
     config = config.replace(num_features=5)
     # States 0 and 2 joined (a split to make), state 1 of sequence 1 apart (a merge).
     z = np.where((z == 1) & (np.arange(3) == 1)[:, None], 3, np.where(z == 2, 0, z))
-    f = np.zeros((3, 5), bool)
-    for i in range(3):
-        f[i, np.unique(z[i])] = True
-    f, z = jnp.asarray(f), jnp.asarray(z, jnp.int32)
-    prior1 = fam.prior(data, 1)
-    stats = sm._partner_stats(fam, data, z, 5)
-    hyper = [jnp.asarray(v, jnp.float64) for v in (1.0, 5.0, 1.5)]
+    f, z, prior1, stats, hyper = split_merge_inputs(fam, data, z, 5)
     out = jax.jit(jax.vmap(lambda key: sm.split_merge_once(
         key, f, z, stats, data, prior1, fam, config, *hyper, frame_widths=(30,))))(
         jax.random.split(jax.random.PRNGKey(6), 256))
