@@ -939,17 +939,18 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
                   - _first_anchor_log_probs(z_merged, data.usable, num_feat, frames=a1,
                                             n_k=n_merged)
                   + log_second)
+    # The targets read the two states' statistics alone: no pass over the frames.
     pair = jnp.stack([ka, kb])
+    pair_now, pair_other = (jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), st)
+                            for st in (stats, stats_other))
 
-    def target(fc, zc, stats_c):  # from the two states' statistics: no pass over the frames
+    def target(fc, zc, split_config):
         return collapsed_pair_log_target(
             fc, zc, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass,
-            stats=jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), stats_c))
+            stats=jax.tree.map(lambda a, b: jnp.where(is_split == split_config, a, b),
+                               pair_other, pair_now))  # the other configuration's, or z's
 
-    stats_split, stats_merged = (
-        jax.tree.map(lambda a, b: jnp.where(is_split, a, b), stats_other, stats),
-        jax.tree.map(lambda a, b: jnp.where(is_split, a, b), stats, stats_other))
-    log_split = (target(f_split, z_split, stats_split) - target(f_merged, z_merged, stats_merged)
+    log_split = (target(f_split, z_split, True) - target(f_merged, z_merged, False)
                  + log_anchor - log_q
                  + jnp.log(jnp.maximum(n_free_merged, 1.0)))
     log_ratio = jnp.where(is_split, log_split, -log_split)
