@@ -142,8 +142,8 @@ def against(rev, emission, num_frames, num_sweeps):
                 if proc.stdout.readline().strip() != "ready":
                     raise RuntimeError(f"the {name} worker failed to start")
             times = {name: [] for name in procs}
-            same = True
-            for _ in range(num_sweeps):
+            first_differing = None  # the first timed sweep after which the states differ
+            for sweep_number in range(num_sweeps):
                 digests = set()
                 for name, proc in procs.items():
                     proc.stdin.write("\n")
@@ -151,7 +151,8 @@ def against(rev, emission, num_frames, num_sweeps):
                     seconds, digest = proc.stdout.readline().split()
                     times[name].append(float(seconds))
                     digests.add(digest)
-                same &= len(digests) == 1
+                if len(digests) > 1 and first_differing is None:
+                    first_differing = sweep_number
             for proc in procs.values():
                 proc.stdin.close()
                 proc.wait()
@@ -161,6 +162,8 @@ def against(rev, emission, num_frames, num_sweeps):
     med = {name: 1e3 * np.median(t) for name, t in times.items()}
     low = {name: 1e3 * np.min(t) for name, t in times.items()}
     (a, b) = procs
+    same = ("True" if first_differing is None else
+            f"False (they differ from timed sweep {first_differing} of {num_sweeps} on)")
     print(f"{emission}: {a} {med[a]:.0f} ms (min {low[a]:.0f}), {b} {med[b]:.0f} ms "
           f"(min {low[b]:.0f}): {a} / {b} {med[a] / med[b]:.2f}x (minima "
           f"{low[a] / low[b]:.2f}x); same states and features in every sweep: {same}",

@@ -239,6 +239,15 @@ def _half_stats(fam, y, mask, code, num=2):
     return fam.family.sequence_stats(y, mask, code, num)
 
 
+def _halves_from_whole(fam, y, mask, code, whole):
+    """:func:`_half_stats` of a code that gives every merged frame a half (0 or 1), from the
+    first half's statistics and those of all the merged frames (``whole``,
+    :func:`_whole_stats`): the second half is their difference, which halves the passes over
+    the frames (rounding aside, the same sums)."""
+    first = _half_stats(fam, y, mask, code, num=1)  # code 1: no weight
+    return jax.tree.map(lambda a, w: jnp.concatenate([a, w - a], axis=1), first, whole)
+
+
 def _pool(fam, seq):
     """Per-sequence statistics -> (statistics of the shared parameters, log normaliser):
     their sums, or with sequence offsets the pooled ones with the offsets integrated out."""
@@ -293,10 +302,11 @@ def _whole_stats(fam, data, merged):
 
 
 def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *, shared=None,
-                       time=None, with_stats=False):
+                       whole=None, time=None, with_stats=False):
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
     the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them
-    (``shared``: :func:`_shared_offsets`, when the caller has them; ``time`` [N, T]: each
+    (``shared``: :func:`_shared_offsets`, ``whole``: :func:`_whole_stats`, when the caller
+    has them; ``time`` [N, T]: each
     frame's index in its sequence, when the frames are a compact view, :func:`_compact_view`).
     ``with_stats``: also their :func:`_half_stats`, which the launch computes anyway."""
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
@@ -313,8 +323,10 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *,
     near_a, near_b = around(anchor_a), around(anchor_b)
     seeds = jnp.where(anchor_a | (near_a & merged & ~near_b), 0,
                       jnp.where(anchor_b | (near_b & merged & ~near_a), 1, 2)).astype(jnp.int32)
+    if whole is None:
+        whole = _whole_stats(fam, data, merged)
     if shared is None:
-        shared = _shared_offsets(fam, prior2, _whole_stats(fam, data, merged))
+        shared = _shared_offsets(fam, prior2, whole)
 
     def launch(carry, _):
         code, seq = carry
@@ -322,7 +334,7 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *,
                                   data.mask)
         new = jnp.where(ll[..., 1] > ll[..., 0], 1, 0)
         code = jnp.where(merged, jnp.where(anchors < 2, anchors, new), 2).astype(jnp.int32)
-        return (code, _half_stats(fam, data.y, data.mask, code)), None
+        return (code, _halves_from_whole(fam, data.y, data.mask, code, whole)), None
 
     seed_stats = _half_stats(fam, data.y, data.mask, seeds)
     (launched, launch_stats), _ = lax.scan(launch, (seeds, seed_stats), None,
@@ -406,7 +418,7 @@ def _allocate(key, data, fam, prior2, merged, in_s, anchor_a, anchor_b, codes, l
             key_s, emission, merged_s, rho, log_w, evaluate, x_given[s], opt_given[s],
             None if frames is None else (frames[0][s], frames[1]))
         code = jnp.where(merged_s, x_s.astype(jnp.int32), 2)
-        stats_s = _half_stats(fam, y_s, mask_s, code[None])
+        stats_s = _halves_from_whole(fam, y_s, mask_s, code[None], whole_s)
         allocated = jax.tree.map(lambda a, b: a.at[s].set(b[0]), allocated, stats_s)
         return (allocated, done.at[s].set(True),
                 log_q + jnp.where(in_s[s], lq, 0.0)), (x_s, opt_s)
@@ -862,8 +874,8 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
         whole = _whole_stats(fam, view, merged)
         shared = _shared_offsets(fam, prior2, whole)
         seeds, launched, seed_stats, launch_stats = _provisional_codes(
-            view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, time=time,
-            with_stats=True)
+            view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, whole=whole,
+            time=time, with_stats=True)
         first = jnp.where(use_launch, launched, seeds)
         second = jnp.where(use_launch, seeds, launched)
         x, opt, log_q1, halves = _allocate(

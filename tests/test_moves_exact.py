@@ -642,9 +642,11 @@ def test_compact_view_gives_the_same_split_proposal(x64, emission):
     def proposal(view, merged, anchor_a, anchor_b, time, key, x_given, opt_given):
         seeds, launched, *stats = sm._provisional_codes(
             view, fam, prior2, merged, anchor_a, anchor_b, config, time=time, with_stats=True)
-        # The statistics the launch hands over are those of its codes.
+        # The statistics the launch hands over are those of its codes (to rounding: the
+        # launch's second half is all merged frames' statistics less the first half's).
         drift = jnp.max(jnp.stack([
-            jnp.max(jnp.abs(a - b)) for codes, st in zip((seeds, launched), stats)
+            jnp.max(jnp.abs(a - b) / (1.0 + jnp.abs(b)))
+            for codes, st in zip((seeds, launched), stats)
             for a, b in zip(jax.tree.leaves(st),
                             jax.tree.leaves(sm._half_stats(fam, view.y, view.mask, codes)))]))
         frames = None if time is None else (time, num_frames)
@@ -672,7 +674,7 @@ def test_compact_view_gives_the_same_split_proposal(x64, emission):
             np.testing.assert_array_equal(np.asarray(g[1]), np.asarray(r[1]))
             np.testing.assert_allclose(float(g[2]), float(r[2]), rtol=1e-10, atol=1e-9)
         assert np.isfinite(float(ref[3][2]))
-        assert float(ref[4]) == 0.0 and float(got[4]) == 0.0
+        assert float(ref[4]) < 1e-12 and float(got[4]) < 1e-12
         drawn_both += int(np.sum(np.asarray(ref[2][1]) == 2))
     assert drawn_both >= 4, drawn_both
 
