@@ -49,8 +49,39 @@ held in different modes, whose states (printed per sequence below) differ in the
 states of the travel blocks and in which driver's console or phone shares a state with
 another behaviour.
 
+Is it the drivers' shared posture (an offset common to all their behaviours, which the model's
+offsets of each state must each absorb)? ``--oracle-shift`` subtracts it before the fit, from
+the truth: each driver's mean straight-ahead frame moved to the drivers' mean (seed 0, default
+scale, 2026-12-23, after that day's rounding changes; R-hat of num_active_states /
+obs_log_lik, Hamming of the point segmentation on blocks, chains' mean log posterior):
+
+| fit | R-hat | Hamming | chains' log posterior |
+|---|---|---|---|
+| none (the pipeline's fit) | 1.24 / 2.26 | 0.108 | 20967, 21161, 21145, 20966 |
+| ``--oracle-shift`` (c = 0.2, the pipeline's) | 5.97 / 2.58 | 0.133 | 22233, 22303, 22210, 22086 |
+| ``--oracle-shift``, c resampled (see below) | 1.92 / 2.16 | 0.276 | 22237, 22187, 21967, 22118 |
+| ``--oracle-shift --set sequence_effects=2.0`` | 3.96 / 2.65 | 0.222 | 21564, 21435, 21607, 21625 |
+
+(c resampled: ``--set resample_sequence_effects=True``.) No: without the posture the chains
+still disagree, and a learned c still falls (to 0.04-0.10 in the four chains, measured before
+the rounding changes; one state again holds phone, console or mirror for different drivers);
+tighter offsets (c = 2) split behaviours by driver instead. What is left of the
+drivers' differences is per behaviour (each driver's own targets of the distractions, 6 cm per
+coordinate, and turn angles), and the model's offsets ``offset_ik ~ N(0, cov_k / c)`` have the
+shape of the within-state covariance, a conjugate choice: the block averages barely move
+within a pose in some coordinates that differ between drivers by several of their standard
+deviations, so a c that lets the offsets cover the drivers lets them cover the distance
+between behaviours in others. The exercise benchmark's learned c (~0.01,
+benchmarks/bench_exercise.py) is the same limit. Offsets with a covariance of their own
+(``offset_ik ~ N(0, diag(tau^2))``) are not conjugate to the states' covariances. One way
+that keeps every collapsed target in its normal-inverse-Wishart form: carry the offsets in the
+state and integrate (mean_k, cov_k) out given them (the statistics of the frames less their
+offsets are linear in the per-sequence statistics); a move that gives a sequence a state it
+did not use then proposes that offset from the frames, with its density in the acceptance
+ratio. Not built yet.
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
-[--num-warmup N] [--set FIELD=VALUE ...]   (FIELD: any BPHMMConfig field)
+[--num-warmup N] [--set FIELD=VALUE ...] [--oracle-shift]   (FIELD: any BPHMMConfig field)
 """
 
 from __future__ import annotations
@@ -64,6 +95,7 @@ import numpy as np
 
 from inference import split_merge as sm
 from inference import sweep as sw
+from inference.segmentation import normalised_hamming
 
 
 def relabel_onto(z, f, z_ref, mask):
@@ -86,6 +118,8 @@ def main(argv=None):
     parser.add_argument("--num-warmup", type=int, default=None)
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a BPHMMConfig field of the fit (Python literal), repeatable")
+    parser.add_argument("--oracle-shift", action="store_true",
+                        help="subtract each driver's posture (from the truth) before the fit")
     args = parser.parse_args(argv)
 
     from experiments import pipeline
@@ -107,11 +141,17 @@ def main(argv=None):
     demos = driving.demonstrations(k_demo, config, s["num_sequences"], s["num_frames"])
     y, _ = standardise(demos.y, demos.mask)
     y = np.where(demos.mask[..., None], y, 0.0)
+    if args.oracle_shift:  # each driver's mean straight-ahead frame moved to the drivers' mean
+        straight = (np.asarray(demos.behaviour) == driving.STRAIGHT) & demos.mask
+        posture = np.stack([y[i][straight[i]].mean(0) for i in range(y.shape[0])])
+        y = np.where(demos.mask[..., None], y - (posture - posture.mean(0))[:, None], 0.0)
     fit, bp_config, *_ = pipeline.fit_states(k_fit, y, demos.mask, s, config.epoch_frames)
     block = s["block_frames"]
     mask = np.asarray(fit.mask)
     truth = np.asarray(demos.behaviour)[:, ::block][:, :mask.shape[1]]
     print("diagnostics:", fit.diagnostics["rhat"])
+    print(f"Hamming of the point segmentation (blocks): "
+          f"{normalised_hamming(truth, np.asarray(fit.segmentation), mask):.3f}")
     print("chains' mean collapsed log posterior (last 10 draws):",
           np.round(fit.chain_log_posterior().mean(1), 1))
 
