@@ -306,8 +306,8 @@ def _provisional_codes(data, fam, prior2, merged, anchor_a, anchor_b, config, *,
     """Two provisional assignments of the merged frames (0 = a, 1 = b, 2 = not merged):
     the anchors' neighbourhoods alone, and the anchored 2-means launch seeded by them
     (``shared``: :func:`_shared_offsets`, ``whole``: :func:`_whole_stats`, when the caller
-    has them; ``time`` [N, T]: each
-    frame's index in its sequence, when the frames are a compact view, :func:`_compact_view`).
+    has them; ``time`` [N, T]: each frame's index in its sequence, when the frames are a
+    compact view, :func:`_compact_view`).
     ``with_stats``: also their :func:`_half_stats`, which the launch computes anyway."""
     anchors = jnp.where(anchor_a, 0, jnp.where(anchor_b, 1, 2)).astype(jnp.int32)
     # Merged frames near each anchor (same sequence, within split_merge_anchor_window frames):
