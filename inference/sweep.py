@@ -205,10 +205,10 @@ class EmissionFamily:
             return self.family.offset_log_likelihood(emission.params, emission.offsets, y, mask)
         return self.family.log_likelihood(emission, y, mask)
 
-    def draw_emission(self, key, prior, data, z, num, *, seq=None, stats=None):
-        """Every state's parameters (and offsets) from their conditional given z (``seq``:
-        the per-sequence statistics of z, ``stats``: without offsets its statistics, when the
-        caller has them)."""
+    def draw_emission(self, key, prior, data, z, num, *, stats=None):
+        """Every state's parameters (and offsets) from their conditional given z (``stats``:
+        the statistics of z when the caller has them, in the form of
+        :func:`inference.split_merge._partner_stats`: with sequence offsets per sequence)."""
         c = self.concentration
         if c is None:
             if stats is None:
@@ -216,6 +216,7 @@ class EmissionFamily:
             return self.family.sample(key, self.family.posterior(prior, stats))
         # Split, not fold_in(key, 1): that is the key sample() draws the means with.
         key, key_offsets = jax.random.split(key)
+        seq = stats
         if seq is None:
             seq = self.family.sequence_stats(data.y, data.mask, z, num)
         stats, _ = self.family.offset_stats(seq, c)
@@ -931,18 +932,16 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         info = info._replace(swap_tries=sw_counts[0], swap_accepts=sw_counts[1])
     counts = transition_counts(z, data.extent, num_feat, dtype)
     prior_all = fam.prior(data, num_feat)
-    # z is final from here on: steps 5 and 6 share its per-sequence statistics.
-    seq = None
-    if has_offsets:
-        seq = (fam.family.sequence_stats(data.y, data.mask, z, num_feat) if z_stats is None
-               else z_stats)
+    # z is final from here on: steps 5 and 6 share its statistics (per sequence with offsets).
+    if has_offsets and z_stats is None:
+        z_stats = fam.family.sequence_stats(data.y, data.mask, z, num_feat)
     if "hyper" in moves and config.num_hyper_steps > 0:
         if has_offsets:  # split: fold_in(k, i) is split(k, n)[i], a key update_hyper uses
             k_hyper, k_conc = jax.random.split(k_hyper)
         gamma, kappa, rate = update_hyper(k_hyper, counts, f, gamma, kappa, config)
         if has_offsets and config.resample_sequence_effects:
-            c, rate_c = update_concentration(k_conc, params.concentration, seq, prior_all, fam,
-                                             config)
+            c, rate_c = update_concentration(k_conc, params.concentration, z_stats, prior_all,
+                                             fam, config)
             fam = fam.with_concentration(c)
             rate = jnp.concatenate([rate, rate_c[None]])
         elif has_offsets:
@@ -956,8 +955,7 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_draws, [shape_g, shape_s, shape_a, shape_b,
                   jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
     eta = eta_from_log_gammas(f, log_g, log_s)
-    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, seq=seq,
-                               stats=None if has_offsets else z_stats)
+    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, stats=z_stats)
     omega = omega_from_log_gammas(log_x, log_y)
     if config.resample_ibp_mass:
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
