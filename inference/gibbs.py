@@ -410,7 +410,7 @@ class BPHMMResult:
                         "hamming_to_point": self.hamming_to_point,
                         "feature_flips": st["feature_flips"],
                         "hyper_accept_rate": st["hyper_accept_rate"]}
-        for move in ("birth", "death", "split", "merge", "swap"):
+        for move in ("birth", "death", "split", "merge", "resplit", "swap"):
             if f"{move}_tries" not in st:  # a fit saved before the move existed
                 continue
             tries, accepts = st[f"{move}_tries"], st[f"{move}_accepts"]
@@ -517,7 +517,7 @@ class BPHMMResult:
             warnings.simplefilter("ignore", RuntimeWarning)
             rhat, ess = az.rhat(view), az.ess(view, method="bulk")
         acceptance = {}
-        for move in ("birth", "death", "split", "merge", "swap"):
+        for move in ("birth", "death", "split", "merge", "resplit", "swap"):
             if f"{move}_tries" not in self.stats:  # a fit saved before the move existed
                 continue
             tries = int(self.stats[f"{move}_tries"].sum())

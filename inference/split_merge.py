@@ -56,6 +56,14 @@ One try:
 4. Metropolis-Hastings: ``log r(split) = log p(split) - log p(merged) + log P(anchors | split)
    - log P(anchors | merged) - log q(split | merged) + log n_free(merged)``, and the merge
    ratio is its inverse.
+
+Re-splits (``config.num_resplits`` tries after the split-merge tries, :func:`resplit_once`):
+anchors drawn the same way; when they lie in two states, the frames of both are pooled and
+split again by the same allocation, the current split's ``q`` being the reverse proposal
+(Jain & Neal's restricted merge-split, 2004). A split or a merge alone cannot repair two
+states that each hold a behaviour in some sequences and another behaviour, or transition
+frames, in others (the pooled state is worse than either; each half needs frames of the
+other): the re-split moves frames both ways in one step.
 """
 
 from __future__ import annotations
@@ -67,7 +75,8 @@ from jax.scipy.special import logsumexp
 
 from inference.sweep import feature_log_marginal, transition_counts, transition_log_marginal
 
-__all__ = ["collapsed_pair_log_target", "split_merge", "split_merge_once", "swap_once", "swaps"]
+__all__ = ["collapsed_pair_log_target", "resplit_once", "split_merge", "split_merge_once",
+           "swap_once", "swaps"]
 
 
 def _tree_sum0(tree):
@@ -702,6 +711,28 @@ def _compact_view(data, keep, width):
     return index, view, take, back
 
 
+def _on_view(data, fam, frame_widths, allocations, frames):
+    """``allocations(view, *frames, time=None)`` (its first output x ``[N, T]``, the rest
+    anything) on all frames, or with ``frame_widths`` on a compact view of the frames the
+    proposal reads (``frames[0]``, the merged state's, and their lags) at the least width that
+    holds them, chosen by ``lax.switch`` (a split of a small state reads a small part of the
+    frames); ``frames``: ``[N, T]`` masks, taken onto the view; x is put back on all frames."""
+    if not frame_widths:
+        return allocations(data, *frames)
+    keep = _kept_frames(frames[0], getattr(fam.family, "order", 0))
+
+    def compact(width):
+        def branch():
+            index, view, take, back = _compact_view(data, keep, width)
+            x, *rest = allocations(view, *(take(m) for m in frames), time=index)
+            return (back(x), *rest)
+        return branch
+
+    which = jnp.searchsorted(jnp.asarray(frame_widths), jnp.max(jnp.sum(keep, 1)))
+    return lax.switch(which, [compact(w) for w in frame_widths]
+                      + [lambda: allocations(data, *frames)])
+
+
 def _state_sizes(z, usable, num_feat, dtype):
     """[L] the number of usable frames in each state (a scatter over the frames: a try
     makes one and updates it for the other configuration)."""
@@ -889,27 +920,8 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
                                   shared))[2]
         return x, opt, log_q1, log_q2, halves
 
-    def full():
-        return allocations(data, merged, anchor_a, anchor_b, x_given)
-
-    if frame_widths:
-        # A compact view of the frames the proposal reads, at the least width that holds
-        # them (a split of a small state reads a small part of the frames).
-        keep = _kept_frames(merged, getattr(fam.family, "order", 0))
-
-        def compact(width):
-            def branch():
-                index, view, take, back = _compact_view(data, keep, width)
-                x, *rest = allocations(view, take(merged), take(anchor_a), take(anchor_b),
-                                       take(x_given), time=index)
-                return (back(x), *rest)
-            return branch
-
-        which = jnp.searchsorted(jnp.asarray(frame_widths), jnp.max(jnp.sum(keep, 1)))
-        x, opt, log_q1, log_q2, halves = lax.switch(
-            which, [compact(w) for w in frame_widths] + [full])
-    else:
-        x, opt, log_q1, log_q2, halves = full()
+    x, opt, log_q1, log_q2, halves = _on_view(data, fam, frame_widths, allocations,
+                                              (merged, anchor_a, anchor_b, x_given))
     log_q = jnp.logaddexp(log_q1, log_q2)
     if max_runs:
         # The run allocation's own probability of the split: what it returned, unless a
@@ -974,10 +986,112 @@ def split_merge_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, 
             tried, accept)
 
 
+def resplit_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass, *,
+                 frame_widths=()):
+    """One re-split try (a restricted merge-split, Jain & Neal 2004).
+
+    Two anchors drawn as :func:`split_merge_once` draws them; when they lie in two states
+    ``ka != kb``, the frames of both are pooled and split again by the split proposal's
+    sequential allocation from the anchored 2-means launch (anchor 1's part stays ``ka``,
+    anchor 2's ``kb``), and Metropolis-Hastings accepts the new split with
+    ``log r = log p(new) - log p(now) + log P(anchors | new) - log P(anchors | now)
+    + log q(now) - log q(new)``: the reverse try, from the new state with the same anchors and
+    visiting order, proposes the current split with probability q(now). It moves frames
+    between two states in several sequences at once, which neither a split nor a merge does
+    alone (two states that each hold one behaviour in some sequences and another, or
+    transition frames, in others). Same arguments and returns as :func:`split_merge_once`
+    (``is_split`` always False; anchors in one state: not tried)."""
+    num_seq, num_frames = z.shape
+    dtype = prior1.dof.dtype
+    prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
+    k_a1, k_a2, k_alloc, k_acc = jax.random.split(key, 4)
+    num_feat = f.shape[1]
+    n_k = _state_sizes(z, data.usable, num_feat, dtype)
+    first_law = _first_anchor_log_probs(z, data.usable, num_feat, n_k=n_k)
+    a1 = _categorical(k_a1, first_law)
+    prior_all = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (num_feat,) + a.shape[1:]),
+                             prior1)
+    flat = z.reshape(-1)
+    ka = flat[a1]
+
+    def second_anchor(zc, stats_c, n_c, **at):
+        partner = _merge_partner_log_probs(ka, zc, stats_c, data, prior_all, fam, n_k=n_c)
+        return _second_anchor_log_probs(a1, zc, data, partner, n_k=n_c, **at)
+
+    logits2, have_pair, similar = second_anchor(z, stats, n_k)
+    a2 = _categorical(k_a2, logits2)
+    kb = flat[a2]
+    tried = have_pair & (ka != kb)
+
+    f_merged = f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False)
+    z_merged = jnp.where(z == kb, ka, z)
+    in_s = f_merged[:, ka]
+    merged = (z_merged == ka) & in_s[:, None]
+    anchor_a = (jnp.arange(num_seq * num_frames) == a1).reshape(num_seq, num_frames)
+    anchor_b = (jnp.arange(num_seq * num_frames) == a2).reshape(num_seq, num_frames)
+    x_now = merged & (z == kb)
+    opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
+
+    def allocations(view, merged, anchor_a, anchor_b, x_now, time=None):
+        """(x, opt, log q of the new split, log q of the current one, the per-sequence
+        statistics of x's halves) on a view of the frames. One allocation, the anchored
+        2-means launch standing in for the sequences not yet visited (split_merge_once's
+        mixture part that separates two behaviours), which also scores the current split."""
+        whole = _whole_stats(fam, view, merged)
+        shared = _shared_offsets(fam, prior2, whole)
+        _, launched, _, launch_stats = _provisional_codes(
+            view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, whole=whole,
+            time=time, with_stats=True)
+        inputs = (launch_stats, launch_stats, whole, shared)
+        x, opt, log_q_new, halves = _allocate(
+            k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, launched, launched,
+            False, x_now, opt_now, inputs=inputs,
+            frames=None if time is None else (time, num_frames))
+        log_q_now = _allocate(k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                              launched, launched, True, x_now, opt_now, inputs=inputs)[2]
+        return x, opt, log_q_new, log_q_now, halves
+
+    x, opt, log_q_new, log_q_now, halves = _on_view(data, fam, frame_widths, allocations,
+                                                    (merged, anchor_a, anchor_b, x_now))
+    f_new = (f_merged.at[:, ka].set(in_s & (opt != 1)).at[:, kb].set(in_s & (opt != 0)))
+    z_new = jnp.where(merged & x, kb, z_merged)
+
+    # The new state's statistics: the pooled two states less the new second part, and it.
+    axis = _state_axis(fam)
+    part = jax.tree.map(lambda a: a[:, 1] if axis else jnp.sum(a[:, 1], 0), halves)
+
+    def moved_to_kb(a, p):
+        a = jnp.moveaxis(a, axis, 0)
+        a = a.at[ka].set(a[ka] + a[kb] - p).at[kb].set(p)
+        return jnp.moveaxis(a, 0, axis)
+
+    stats_new = jax.tree.map(moved_to_kb, stats, part)
+    moved = jnp.sum(merged & x & data.usable).astype(dtype)
+    n_new = n_k.at[ka].set(n_k[ka] + n_k[kb] - moved).at[kb].set(moved)
+    log_anchor = (_first_anchor_log_probs(z_new, data.usable, num_feat, frames=a1, n_k=n_new)
+                  - first_law[a1]
+                  + second_anchor(z_new, stats_new, n_new, frames=a2, similar=similar)[0]
+                  - logits2[a2])
+    pair = jnp.stack([ka, kb])
+
+    def target(fc, zc, st):
+        return collapsed_pair_log_target(
+            fc, zc, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass,
+            stats=jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), st))
+
+    log_ratio = (target(f_new, z_new, stats_new) - target(f, z, stats) + log_anchor
+                 + log_q_now - log_q_new)
+    accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
+    stats_out = jax.tree.map(lambda a, b: jnp.where(accept, a, b), stats_new, stats)
+    return (jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), stats_out,
+            jnp.zeros((), bool), tried, accept)
+
+
 def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *, compact=True,
                 with_stats=False):
-    """``config.num_split_merge`` tries in a row; returns (f, z, counts [4] = split tries,
-    split accepts, merge tries, merge accepts), and with ``with_stats`` the
+    """``config.num_split_merge`` tries in a row, then ``config.num_resplits`` re-split tries
+    (:func:`resplit_once`); returns (f, z, counts [6] = split tries, split accepts, merge
+    tries, merge accepts, re-split tries, re-split accepts), and with ``with_stats`` the
     :func:`_partner_stats` of the final z, which the tries carry (the sweep's conjugate
     draws read them). ``compact``: the proposals run on compact views of the frames where
     they are long (:func:`compact_frame_widths`); under vmap (vectorized chains) every branch
@@ -995,11 +1109,28 @@ def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *,
 
     # The states' statistics are computed once and carried (each try updates them).
     stats = _partner_stats(fam, data, z, f.shape[1])
+    if config.num_resplits:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
+        key, k_resplit = jax.random.split(key)
     (f, z, stats), counts = lax.scan(body, (f, z, stats),
                                      jax.random.split(key, config.num_split_merge))
+    counts = jnp.sum(counts, 0)
+    if config.num_resplits:
+        def resplit(carry, key):
+            f, z, stats = carry
+            f, z, stats, _, tried, accepted = resplit_once(
+                key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_mass,
+                frame_widths=widths)
+            return (f, z, stats), jnp.stack([tried, accepted]).astype(jnp.int32)
+
+        (f, z, stats), re_counts = lax.scan(
+            resplit, (f, z, stats),
+            jax.random.split(k_resplit, config.num_resplits))
+        counts = jnp.concatenate([counts, jnp.sum(re_counts, 0)])
+    else:
+        counts = jnp.concatenate([counts, jnp.zeros(2, counts.dtype)])
     if with_stats:
-        return f, z, jnp.sum(counts, 0), stats
-    return f, z, jnp.sum(counts, 0)
+        return f, z, counts, stats
+    return f, z, counts
 
 
 # ---------------------------------------------------------------------------------------------

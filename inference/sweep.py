@@ -18,8 +18,10 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
      partially collapsed Gibbs sampler (van Dyk and Park 2008): 1 and 2 target the z-marginal,
      so 3 must follow them directly;
   4. ``"split_merge"``: split-merge of features by sequential allocation
-     (:mod:`inference.split_merge`); it targets ``p(F, z | y, hyperparameters)`` with the
-     transition weights, emission parameters and feature weights integrated out; then
+     (:mod:`inference.split_merge`), then ``config.num_resplits`` re-splits of two features'
+     frames (:func:`inference.split_merge.resplit_once`); it targets ``p(F, z | y,
+     hyperparameters)`` with the transition weights, emission parameters and feature weights
+     integrated out; then
      ``"swaps"`` (with sequence offsets): two features exchange their labels in one sequence,
      same target (:func:`inference.split_merge.swap_once`);
   5. ``"hyper"``: stickiness and transition concentration by Metropolis-Hastings on ``p(gamma,
@@ -136,6 +138,8 @@ class SweepInfo(NamedTuple):
     split_accepts: Any
     merge_tries: Any
     merge_accepts: Any
+    resplit_tries: Any
+    resplit_accepts: Any
     swap_tries: Any
     swap_accepts: Any
     # [2] (stickiness, transition_concentration), mean over MH steps; [3] with sequence offsets
@@ -145,8 +149,8 @@ class SweepInfo(NamedTuple):
 
 def empty_info(dtype, num_hypers: int = 2) -> SweepInfo:
     zero = jnp.zeros((), jnp.int32)
-    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero,
-                     jnp.zeros(num_hypers, dtype))
+    return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero,
+                     zero, jnp.zeros(num_hypers, dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -919,12 +923,12 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     if run_swaps:  # split, not fold_in: fold_in(k, i) is split(k, n)[i]
         k_split, k_swap = jax.random.split(k_split)
     z_stats = None  # the statistics of z (split_merge._partner_stats), when a move has them
-    if "split_merge" in moves and config.num_split_merge > 0:
+    if "split_merge" in moves and (config.num_split_merge > 0 or config.num_resplits > 0):
         f, z, sm, z_stats = split_merge.split_merge(k_split, f, z, data, prior1, fam, config,
                                                     gamma, kappa, mass, compact=compact,
                                                     with_stats=True)
         info = info._replace(split_tries=sm[0], split_accepts=sm[1], merge_tries=sm[2],
-                             merge_accepts=sm[3])
+                             merge_accepts=sm[3], resplit_tries=sm[4], resplit_accepts=sm[5])
     if run_swaps:
         f, z, sw_counts = split_merge.swaps(k_swap, f, z, data, prior1, fam, config, gamma,
                                             kappa, mass)

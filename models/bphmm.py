@@ -150,6 +150,9 @@ class BPHMMConfig:
       birth_prior_weight: weight of the prior in the birth proposal mixture (0 < w < 1), which
         keeps the death ratio away from zero (Fox et al. 2014).
       num_split_merge: split-merge tries per sweep (Hughes et al. 2012).
+      num_resplits: re-split tries per sweep, after the split-merge tries and part of that
+        move (``inference.split_merge.resplit_once``: the frames of two states pooled and
+        split again by the same sequential allocation, Jain & Neal 2004).
       num_swaps: tries per sweep of the swap move (two features exchange their labels in one
         sequence, ``inference.split_merge.swap_once``); None (default): one per sequence with
         ``sequence_effects``, where a feature can stand for different behaviours in different
@@ -206,6 +209,7 @@ class BPHMMConfig:
     birth_sharpness: float = 1.0
     birth_prior_weight: float = 0.1
     num_split_merge: int = 2
+    num_resplits: int = 0
     num_swaps: int | None = None
     split_merge_launch_iters: int = 2
     split_merge_anchor_window: int = 5
@@ -221,7 +225,7 @@ class BPHMMConfig:
 
         for name in ("num_features", "ar_order", "birth_window", "split_merge_launch_iters"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 1)
-        for name in ("num_birth_proposals", "num_split_merge", "num_hyper_steps",
+        for name in ("num_birth_proposals", "num_split_merge", "num_resplits", "num_hyper_steps",
                      "split_merge_anchor_window", "split_merge_max_runs", "anneal_sweeps"):
             check_int(f"BPHMMConfig.{name}", getattr(self, name), 0)
         if not isinstance(self.moves, tuple) or not set(self.moves) <= set(MOVES):

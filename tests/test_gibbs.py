@@ -62,7 +62,7 @@ def test_outputs_and_arviz(recovery):
     idata = res.idata
     assert {"lp", "num_active_states", "obs_log_lik", "num_shared_features", "hamming_to_point",
             "birth_accept_rate", "death_accept_rate", "split_accept_rate", "merge_accept_rate",
-            "hyper_accept_rate"} <= set(idata.sample_stats.data_vars)
+            "resplit_accept_rate", "hyper_accept_rate"} <= set(idata.sample_stats.data_vars)
     diag = res.diagnostics
     assert set(diag["rhat"]) >= {"num_active_states", "obs_log_lik", "hamming_to_point"}
     assert np.isfinite(diag["ess_bulk"]["obs_log_lik"])

@@ -445,7 +445,8 @@ def split_merge_exact(emission, num_draws, seed, move=None, beta=None):
              "merge_tries": np.sum(tried & ~is_split),
              "split_accepts": np.sum(accepted & is_split),
              "merge_accepts": np.sum(accepted & ~is_split),
-             "num_states": probs.size, "max_prob": probs.max()}
+             "num_states": probs.size, "max_prob": probs.max(),
+             "moved": np.sum(end != start)}
     # Flow balance: an accepted split adds one feature to those z uses and a merge removes
     # one, so at stationarity accepted splits and merges are equally frequent
     # (Var(S - M) = S + M to first order for multinomial counts).
@@ -742,15 +743,22 @@ def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-9)
     is_split, accepted = np.asarray(out[3]), np.asarray(out[5])
     assert np.any(accepted & is_split) and np.any(accepted & ~is_split), (is_split, accepted)
-    # Several tries in a row hand the sweep the statistics of their last z.
-    run = jax.jit(lambda key: sm.split_merge(key, f, z, data, prior1, fam,
-                                             config.replace(num_split_merge=6), *hyper,
-                                             with_stats=True))
+    # Several tries in a row hand the sweep the statistics of their last z, and count each
+    # kind of try (re-splits after the split-merge tries, here once; the exact tests check
+    # the statistics that re-splits carry).
+    resplits = 3 if emission == "gaussian" else 0
+    run = jax.jit(lambda key: sm.split_merge(
+        key, f, z, data, prior1, fam, config.replace(num_split_merge=6, num_resplits=resplits),
+        *hyper, with_stats=True))
+    resplit_tries = 0
     for key in jax.random.split(jax.random.PRNGKey(7), 4):
-        _, z_run, _, carried = run(key)
+        _, z_run, counts, carried = run(key)
+        resplit_tries += int(counts[4])
+        assert counts.shape == (6,) and counts[4] <= resplits and counts[5] <= counts[4], counts
         for a, b in zip(jax.tree.leaves(carried),
                         jax.tree.leaves(sm._partner_stats(fam, data, z_run, 5))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-9)
+    assert resplit_tries > 0 or not resplits
     prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
     axis = sm._state_axis(fam)
     for ka, kb in [(0, 1), (1, 3), (2, 4)]:
@@ -789,6 +797,22 @@ def test_split_merge_on_compact_views_leaves_posterior_invariant(x64):
     assert p_full > P_FLOOR, (p_full, rates)
     assert p_summary > P_FLOOR, (p_summary, rates)
     assert abs(z_flow) < 4.0, (z_flow, rates)
+
+
+@pytest.mark.parametrize("emission, widths", [
+    ("gaussian_offsets", ()), pytest.param("ar", (2,), marks=pytest.mark.slow)])
+def test_resplit_leaves_collapsed_posterior_invariant(x64, emission, widths):
+    """The re-split move (:func:`inference.split_merge.resplit_once`: two states' frames
+    pooled and split again) leaves the exact posterior invariant, with sequence offsets and
+    (VAR(1)) with compact views of width 2 of the 3 frames, and it moves the state."""
+    num_draws = 100_000
+    move = functools.partial(sm.resplit_once, frame_widths=widths)
+    p_full, p_summary, _, rates = split_merge_exact(emission, num_draws, seed=3, move=move)
+    assert rates["split_tries"] == 0, rates
+    assert rates["merge_tries"] > 0.3 * num_draws, rates  # the re-split tries
+    assert rates["moved"] > 0.02 * num_draws, rates
+    assert p_full > P_FLOOR, (p_full, rates)
+    assert p_summary > P_FLOOR, (p_summary, rates)
 
 
 @pytest.mark.slow
