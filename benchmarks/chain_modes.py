@@ -80,8 +80,39 @@ offsets are linear in the per-sequence statistics); a move that gives a sequence
 did not use then proposes that offset from the frames, with its density in the acceptance
 ratio. Not built yet.
 
+Measured 2026-12-23 (seed 0, default scale, 4 chains; ``--testbed`` changes the data, the
+Hamming's part within one block of a true switch printed beside it):
+
+| fit | R-hat | Hamming (near switches) | chains' log posterior |
+|---|---|---|---|
+| A: no re-splits | 1.24 / 2.26 | 0.108 (0.070) | 20967, 21161, 21145, 20966 |
+| B: drivers alike, no re-splits | 3.02 / 2.60 | 0.166 | 21887, 21754, 21816, 21749 |
+| C: 0.1 s travel, no re-splits | 1.96 / 1.27 | 0.039 (0.031) | 23093, 23128, 23303, 23236 |
+| C, ``num_swaps=100`` | 1.91 / 1.87 | 0.036 (0.031) | 23081, 22989, 23073, 23217 |
+| C, ``num_resplits=4`` (*) | 2.13 / 1.33 | 0.038 (0.031) | 23293, 23193, 23305, 23258 |
+| the pipeline's fit (2 re-splits) | 1.86 / 2.03 | 0.108 (0.071) | 21174, 21169, 21037, 21168 |
+
+(A: ``--set num_resplits=0``; B: ``--testbed target_offset_std=0.0 --testbed
+turn_offset_std=0.0 --testbed one_hand_prob=0.0 --oracle-shift --set num_resplits=0``; C:
+``--testbed travel_s=0.1 --set num_resplits=0``, the rows below it with re-splits or swaps as
+given.)
+
+Drivers made alike do not join the chains either (each behaviour then gets a second state of
+its transition blocks in every sequence). Two thirds of the default fit's Hamming lies at the
+switches: the testbed labels the 0.4 s travel with the behaviour entered, which no pose model
+can see (``benchmarks/travel_floor.py``: with the truth's Gaussians the block decoder makes
+0.083, 0.077 of it there; at ``travel_s=0.1`` 0.027). 100 swap tries leave no swap that gains
+more than 5 nats, and the chains stay apart. With re-splits (``BPHMMConfig.num_resplits``)
+every chain holds each behaviour as one state shared by all drivers (without them two of the
+four hold console for two drivers and phone for the other two in one state; with 4
+re-splits (*) at the default travel one chain of four still did): what is left between the
+chains is the transient states of the travel blocks, which set num_active_states' R-hat.
+(*: a first version of the move, whose proposal was the split's two-part mixture, each split
+scored under both parts; the move now uses the 2-means launch alone, at half the cost.)
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
-[--num-warmup N] [--set FIELD=VALUE ...] [--oracle-shift]   (FIELD: any BPHMMConfig field)
+[--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
+(--set: any BPHMMConfig field of the fit; --testbed: any TestbedConfig field of the data)
 """
 
 from __future__ import annotations
@@ -111,6 +142,27 @@ def relabel_onto(z, f, z_ref, mask):
     return z_new, f_new
 
 
+def errors_near_switches(truth, seg, mask, radius=1):
+    """(Hamming, its part from blocks within `radius` blocks of a change of the true behaviour,
+    the share of blocks that lie there), after the one-to-one matching of normalised_hamming."""
+    from scipy.optimize import linear_sum_assignment
+
+    truth, seg, mask = np.asarray(truth), np.asarray(seg), np.asarray(mask, bool)
+    near = np.zeros_like(mask)
+    change = np.zeros_like(mask)
+    change[:, 1:] = (truth[:, 1:] != truth[:, :-1]) & mask[:, 1:] & mask[:, :-1]
+    for shift in range(-radius, radius + 1):  # a change at t: blocks t - 1 - radius .. t + radius
+        near |= np.roll(change, shift, axis=1) | np.roll(change, shift - 1, axis=1)
+    near &= mask
+    conf = np.zeros((truth.max() + 1, seg.max() + 1))
+    np.add.at(conf, (truth[mask], seg[mask]), 1)
+    rows, cols = linear_sum_assignment(-conf)
+    partner = dict(zip(cols, rows))
+    wrong = mask & (np.vectorize(lambda k: partner.get(k, -1))(seg) != truth)
+    total = mask.sum()
+    return wrong.sum() / total, (wrong & near).sum() / total, near.sum() / total
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
@@ -118,6 +170,8 @@ def main(argv=None):
     parser.add_argument("--num-warmup", type=int, default=None)
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a BPHMMConfig field of the fit (Python literal), repeatable")
+    parser.add_argument("--testbed", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TestbedConfig field of the data (Python literal), repeatable")
     parser.add_argument("--oracle-shift", action="store_true",
                         help="subtract each driver's posture (from the truth) before the fit")
     args = parser.parse_args(argv)
@@ -129,14 +183,17 @@ def main(argv=None):
     s = pipeline.scale_settings(args.scale)
     if args.num_warmup is not None:
         s["num_warmup"] = args.num_warmup
-    sampler = {}
-    for item in args.set:
-        field, sep, value = item.partition("=")
-        if not sep:
-            parser.error(f"--set expects FIELD=VALUE, got {item!r}")
-        sampler[field] = ast.literal_eval(value)
-    s["sampler"] = sampler
-    config = driving.TestbedConfig()
+    def fields(items, flag):
+        out = {}
+        for item in items:
+            field, sep, value = item.partition("=")
+            if not sep:
+                parser.error(f"{flag} expects FIELD=VALUE, got {item!r}")
+            out[field] = ast.literal_eval(value)
+        return out
+
+    s["sampler"] = fields(args.set, "--set")
+    config = driving.TestbedConfig(**fields(args.testbed, "--testbed"))
     k_demo, k_fit = jax.random.split(jax.random.PRNGKey(args.seed), 8)[:2]
     demos = driving.demonstrations(k_demo, config, s["num_sequences"], s["num_frames"])
     y, _ = standardise(demos.y, demos.mask)
@@ -152,6 +209,9 @@ def main(argv=None):
     print("diagnostics:", fit.diagnostics["rhat"])
     print(f"Hamming of the point segmentation (blocks): "
           f"{normalised_hamming(truth, np.asarray(fit.segmentation), mask):.3f}")
+    ham, ham_near, share_near = errors_near_switches(truth, np.asarray(fit.segmentation), mask)
+    print(f"  of which {ham_near:.3f} from the blocks within one block of a true switch "
+          f"({share_near:.3f} of all blocks), {ham - ham_near:.3f} from the rest")
     print("chains' mean collapsed log posterior (last 10 draws):",
           np.round(fit.chain_log_posterior().mean(1), 1))
 
