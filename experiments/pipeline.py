@@ -144,19 +144,25 @@ SCALE_SETTINGS = {
     # within-state covariance, and the wheel marker barely moves within a pose while drivers
     # differ there by ~14 mm), where the offsets bridge phone, console and mirror, which
     # then share one state (Hamming 0.305).
+    # Re-splits (BPHMMConfig.num_resplits, two a sweep; off at "tiny", whose fit is a smoke
+    # test): at seed 0, default scale, 2026-12-23 (benchmarks/chain_modes.py), all four chains
+    # hold each of the six behaviours as one state shared by the drivers, where without them
+    # two chains keep one state that is console for two drivers and phone for the other two
+    # (the chains' collapsed log posteriors 21174 / 21169 / 21037 / 21168 against 20967 /
+    # 21161 / 21145 / 20966); they still differ in the transient states of the travel blocks.
     "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
                  num_chains=2, mc_samples=20_000, truth_samples=20_000, num_epochs=3000,
                  horizon=3, num_beliefs=32, calibration_frames=2000, calibration_epochs=500),
     "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
-                    num_sequences=4,
+                    num_sequences=4, num_resplits=2,
                     num_frames=14000, num_features=30, num_warmup=300, num_samples=300,
                     num_chains=4, mc_samples=10**6, truth_samples=200_000, num_epochs=40_000,
                     horizon=8, num_beliefs=128, calibration_frames=5000,
                     calibration_epochs=2000),
     "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
-                  num_sequences=4,
+                  num_sequences=4, num_resplits=2,
                   num_frames=14000, num_features=30, num_warmup=2000, num_samples=2000,
                   num_chains=4, mc_samples=10**6, truth_samples=10**6, num_epochs=200_000,
                   horizon=20, num_beliefs=256, calibration_frames=20000,
@@ -285,7 +291,8 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     bp_config = BPHMMConfig(num_features=s["num_features"], emission=s["emission"],
                             ar_order=s["ar_order"], ar_bias=s["emission"] == "ar",
                             prior_coef_from="data",
-                            sequence_effects=s.get("sequence_effects"))
+                            sequence_effects=s.get("sequence_effects"),
+                            num_resplits=s.get("num_resplits", 0))
     bp_config = bp_config.replace(**s.get("sampler", {}))  # other BPHMMConfig fields, if any
     y_fit, mask_fit = block_average(y, mask, block)
     y_fit = np.where(mask_fit[..., None], y_fit, 0.0).astype(y_fit.dtype)
@@ -615,6 +622,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     report = {
         "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
         "block_frames": s["block_frames"], "sequence_effects": s["sequence_effects"],
+        "num_resplits": s.get("num_resplits", 0),
         "true_num_states": nb, "learned_num_states": K, "bphmm_num_states": K_all,
         "transient_states": {str(int(k)): {
             "mean_dwell_frames": float(dwell[k]),
