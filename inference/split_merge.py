@@ -59,11 +59,12 @@ One try:
 
 Re-splits (``config.num_resplits`` tries after the split-merge tries, :func:`resplit_once`):
 anchors drawn the same way; when they lie in two states, the frames of both are pooled and
-split again by the same allocation, the current split's ``q`` being the reverse proposal
-(Jain & Neal's restricted merge-split, 2004). A split or a merge alone cannot repair two
-states that each hold a behaviour in some sequences and another behaviour, or transition
-frames, in others (the pooled state is worse than either; each half needs frames of the
-other): the re-split moves frames both ways in one step.
+split again by the sequential allocation from the anchored 2-means launch, the current
+split's ``q`` being the reverse proposal (Jain & Neal's restricted merge-split, 2004). A
+split or a merge alone cannot repair two states that each hold a behaviour in some
+sequences and another behaviour, or transition frames, in others (the pooled state is worse
+than either; each half needs frames of the other): the re-split moves frames both ways in
+one step.
 """
 
 from __future__ import annotations
