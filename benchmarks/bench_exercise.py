@@ -10,7 +10,9 @@ tempo). Versions, all VAR(1) at L = ``--features``, measured in the same run:
 * ``offsets``: with an intercept and each recording's own offsets of it
   (``sequence_effects=1``, the concentration c resampled, Gamma(1, 1) hyperprior);
 * ``bias_runs``, ``offsets_runs``: ``bias`` and ``offsets`` with the split proposal's run
-  allocation (``split_merge_max_runs=64``; ``inference.split_merge._allocate_runs``).
+  allocation (``split_merge_max_runs=64``; ``inference.split_merge._allocate_runs``);
+* ``bias_resplits``, ``offsets_resplits``: with two re-split tries a sweep
+  (``num_resplits=2``; ``inference.split_merge.resplit_once``).
 
 For each seed x version: ``fit_bphmm`` with ``--chains`` chains of ``--warmup`` + ``--samples``
 sweeps; the number of states with >= 1% of the frames against the truth's 12, the Hamming
@@ -49,6 +51,18 @@ keys without it, a chain that has not changed since)::
 No change without offsets, and within seed-to-seed noise with them (one seed better, one
 worse); ``split_merge_diagnosis.py`` shows why: the merges it enables are taken, and the
 states left apart are apart because the model prefers them so. So it is off by default.
+
+With re-splits (``BPHMMConfig.num_resplits=2``; ``--seeds 2 --versions
+offsets,offsets_resplits``, 2026-12-23, seed 2 by ``one_run`` with the same key; 2-core
+CPU; the "offsets" row reproduces the first table's)::
+
+    | offsets          | 17/21/13 (12/12/12)  | 0.181/0.272/0.088   | 0.180 | 2.55 / 2.46      |
+    | offsets_resplits | 14/20/14 (12/12/12)  | 0.155/0.260/0.119   | 0.178 | 6.27 / 1.99      |
+
+Two seeds gain (3 and 1 fewer states), one loses, the mean is unchanged, and a fit takes
+1.2-1.3x as long (182 -> 219, 217 -> 266, 223 -> 297 s): re-splits stay off by default; the
+driver testbed, where they join the chains' behaviours, uses them
+(``experiments/pipeline.py``).
 
 With offsets the more probable chain is the farther from the truth at seeds 0 and 1 (c
 learned at ~0.01 lets the offsets absorb differences between exercises), so following the
@@ -122,6 +136,10 @@ VERSIONS = {
     "bias_runs": {"split_merge_max_runs": 64},
     "offsets_runs": {"ar_bias": True, "sequence_effects": 1.0, "resample_sequence_effects": True,
                      "split_merge_max_runs": 64},
+    # With two re-split tries a sweep (BPHMMConfig.num_resplits, off by default).
+    "bias_resplits": {"num_resplits": 2},
+    "offsets_resplits": {"ar_bias": True, "sequence_effects": 1.0,
+                         "resample_sequence_effects": True, "num_resplits": 2},
 }
 MIN_SHARE = 0.01
 
