@@ -1024,68 +1024,73 @@ def resplit_once(key, f, z, stats, data, prior1, fam, config, gamma, kappa, ibp_
     kb = flat[a2]
     tried = have_pair & (ka != kb)
 
-    f_merged = f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False)
-    z_merged = jnp.where(z == kb, ka, z)
-    in_s = f_merged[:, ka]
-    merged = (z_merged == ka) & in_s[:, None]
-    anchor_a = (jnp.arange(num_seq * num_frames) == a1).reshape(num_seq, num_frames)
-    anchor_b = (jnp.arange(num_seq * num_frames) == a2).reshape(num_seq, num_frames)
-    x_now = merged & (z == kb)
-    opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
+    def attempt():
+        f_merged = f.at[:, ka].set(f[:, ka] | f[:, kb]).at[:, kb].set(False)
+        z_merged = jnp.where(z == kb, ka, z)
+        in_s = f_merged[:, ka]
+        merged = (z_merged == ka) & in_s[:, None]
+        anchor_a = (jnp.arange(num_seq * num_frames) == a1).reshape(num_seq, num_frames)
+        anchor_b = (jnp.arange(num_seq * num_frames) == a2).reshape(num_seq, num_frames)
+        x_now = merged & (z == kb)
+        opt_now = jnp.where(f[:, ka] & f[:, kb], 2, jnp.where(f[:, kb], 1, 0)).astype(jnp.int32)
 
-    def allocations(view, merged, anchor_a, anchor_b, x_now, time=None):
-        """(x, opt, log q of the new split, log q of the current one, the per-sequence
-        statistics of x's halves) on a view of the frames. One allocation, the anchored
-        2-means launch standing in for the sequences not yet visited (split_merge_once's
-        mixture part that separates two behaviours), which also scores the current split."""
-        whole = _whole_stats(fam, view, merged)
-        shared = _shared_offsets(fam, prior2, whole)
-        _, launched, _, launch_stats = _provisional_codes(
-            view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, whole=whole,
-            time=time, with_stats=True)
-        inputs = (launch_stats, launch_stats, whole, shared)
-        x, opt, log_q_new, halves = _allocate(
-            k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, launched, launched,
-            False, x_now, opt_now, inputs=inputs,
-            frames=None if time is None else (time, num_frames))
-        log_q_now = _allocate(k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b,
-                              launched, launched, True, x_now, opt_now, inputs=inputs)[2]
-        return x, opt, log_q_new, log_q_now, halves
+        def allocations(view, merged, anchor_a, anchor_b, x_now, time=None):
+            """(x, opt, log q of the new split, log q of the current one, the per-sequence
+            statistics of x's halves) on a view of the frames. One allocation, the anchored
+            2-means launch standing in for the sequences not yet visited (split_merge_once's
+            mixture part that separates two behaviours), which also scores the current split."""
+            whole = _whole_stats(fam, view, merged)
+            shared = _shared_offsets(fam, prior2, whole)
+            _, launched, _, launch_stats = _provisional_codes(
+                view, fam, prior2, merged, anchor_a, anchor_b, config, shared=shared, whole=whole,
+                time=time, with_stats=True)
+            inputs = (launch_stats, launch_stats, whole, shared)
+            x, opt, log_q_new, halves = _allocate(
+                k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b, launched, launched,
+                False, x_now, opt_now, inputs=inputs,
+                frames=None if time is None else (time, num_frames))
+            log_q_now = _allocate(k_alloc, view, fam, prior2, merged, in_s, anchor_a, anchor_b,
+                                  launched, launched, True, x_now, opt_now, inputs=inputs)[2]
+            return x, opt, log_q_new, log_q_now, halves
 
-    x, opt, log_q_new, log_q_now, halves = _on_view(data, fam, frame_widths, allocations,
-                                                    (merged, anchor_a, anchor_b, x_now))
-    f_new = (f_merged.at[:, ka].set(in_s & (opt != 1)).at[:, kb].set(in_s & (opt != 0)))
-    z_new = jnp.where(merged & x, kb, z_merged)
+        x, opt, log_q_new, log_q_now, halves = _on_view(data, fam, frame_widths, allocations,
+                                                        (merged, anchor_a, anchor_b, x_now))
+        f_new = (f_merged.at[:, ka].set(in_s & (opt != 1)).at[:, kb].set(in_s & (opt != 0)))
+        z_new = jnp.where(merged & x, kb, z_merged)
 
-    # The new state's statistics: the pooled two states less the new second part, and it.
-    axis = _state_axis(fam)
-    part = jax.tree.map(lambda a: a[:, 1] if axis else jnp.sum(a[:, 1], 0), halves)
+        # The new state's statistics: the pooled two states less the new second part, and it.
+        axis = _state_axis(fam)
+        part = jax.tree.map(lambda a: a[:, 1] if axis else jnp.sum(a[:, 1], 0), halves)
 
-    def moved_to_kb(a, p):
-        a = jnp.moveaxis(a, axis, 0)
-        a = a.at[ka].set(a[ka] + a[kb] - p).at[kb].set(p)
-        return jnp.moveaxis(a, 0, axis)
+        def moved_to_kb(a, p):
+            a = jnp.moveaxis(a, axis, 0)
+            a = a.at[ka].set(a[ka] + a[kb] - p).at[kb].set(p)
+            return jnp.moveaxis(a, 0, axis)
 
-    stats_new = jax.tree.map(moved_to_kb, stats, part)
-    moved = jnp.sum(merged & x & data.usable).astype(dtype)
-    n_new = n_k.at[ka].set(n_k[ka] + n_k[kb] - moved).at[kb].set(moved)
-    log_anchor = (_first_anchor_log_probs(z_new, data.usable, num_feat, frames=a1, n_k=n_new)
-                  - first_law[a1]
-                  + second_anchor(z_new, stats_new, n_new, frames=a2, similar=similar)[0]
-                  - logits2[a2])
-    pair = jnp.stack([ka, kb])
+        stats_new = jax.tree.map(moved_to_kb, stats, part)
+        moved = jnp.sum(merged & x & data.usable).astype(dtype)
+        n_new = n_k.at[ka].set(n_k[ka] + n_k[kb] - moved).at[kb].set(moved)
+        log_anchor = (_first_anchor_log_probs(z_new, data.usable, num_feat, frames=a1, n_k=n_new)
+                      - first_law[a1]
+                      + second_anchor(z_new, stats_new, n_new, frames=a2, similar=similar)[0]
+                      - logits2[a2])
+        pair = jnp.stack([ka, kb])
 
-    def target(fc, zc, st):
-        return collapsed_pair_log_target(
-            fc, zc, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass,
-            stats=jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), st))
+        def target(fc, zc, st):
+            return collapsed_pair_log_target(
+                fc, zc, ka, kb, data, prior2, fam, gamma, kappa, ibp_mass,
+                stats=jax.tree.map(lambda a: jnp.take(a, pair, axis=axis), st))
 
-    log_ratio = (target(f_new, z_new, stats_new) - target(f, z, stats) + log_anchor
-                 + log_q_now - log_q_new)
-    accept = tried & (jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio)
-    stats_out = jax.tree.map(lambda a, b: jnp.where(accept, a, b), stats_new, stats)
-    return (jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), stats_out,
-            jnp.zeros((), bool), tried, accept)
+        log_ratio = (target(f_new, z_new, stats_new) - target(f, z, stats) + log_anchor
+                     + log_q_now - log_q_new)
+        accept = jnp.log(jax.random.uniform(k_acc, dtype=dtype)) < log_ratio
+        stats_out = jax.tree.map(lambda a, b: jnp.where(accept, a, b), stats_new, stats)
+        return jnp.where(accept, f_new, f), jnp.where(accept, z_new, z), stats_out, accept
+
+    # Anchors in one state: nothing to re-split, and no pass over the frames.
+    f_out, z_out, stats_out, accept = lax.cond(
+        tried, attempt, lambda: (f, z, stats, jnp.zeros((), bool)))
+    return f_out, z_out, stats_out, jnp.zeros((), bool), tried, accept
 
 
 def split_merge(key, f, z, data, prior1, fam, config, gamma, kappa, ibp_mass, *, compact=True,
