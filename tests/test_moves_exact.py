@@ -609,7 +609,9 @@ def split_merge_inputs(fam, data, z, num_features):
     return f, z, fam.prior(data, 1), stats, hyper
 
 
-@pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
+# VAR(2) behind `slow` (CI time); the default Geweke test with VAR(2) runs every move.
+@pytest.mark.parametrize("emission", ["gaussian", pytest.param("ar2", marks=pytest.mark.slow),
+                                      "ar_offsets"])
 def test_compact_view_gives_the_same_split_proposal(x64, emission):
     """On a compact view of the frames (:func:`inference.split_merge._compact_view`: the
     merged frames and the frames before each, VAR lags included), the split proposal's
@@ -723,7 +725,9 @@ def test_anchor_draws_are_jax_categorical_draws():
     assert np.all(np.asarray(got) == 0)  # the last law: no frame at all
 
 
-@pytest.mark.parametrize("emission", ["gaussian", "ar2", "ar_offsets"])
+# VAR(2) behind `slow` (CI time); the default Geweke test with VAR(2) runs every move.
+@pytest.mark.parametrize("emission", ["gaussian", pytest.param("ar2", marks=pytest.mark.slow),
+                                      "ar_offsets"])
 def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
     """The move scores both configurations from statistics it carries (the current ones, and
     the other configuration's by adding or moving the allocated part, summed on a compact
