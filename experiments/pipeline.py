@@ -741,7 +741,8 @@ def plot_segmentation(demos, segmentation, labels, behaviours, *, truth: bool = 
 
 # Label-invariant per-draw statistics: R-hat across chains is meaningful for these (feature
 # labels are exchangeable, so a per-label quantity can disagree between converged chains).
-DIAGNOSTIC_STATS = ("num_active_states", "obs_log_lik", "hamming_to_point", "num_shared_features")
+DIAGNOSTIC_STATS = ("num_active_states", "num_large_states", "obs_log_lik", "hamming_to_point",
+                    "num_shared_features")
 
 
 def mcmc_diagnostics(fit):

@@ -57,8 +57,10 @@ def table(data: dict) -> str:
          f"**{p['hamming']:.3f}**"),
         ("frames whose state's label is wrong (transient states count as wrong)",
          f"{p['hamming_after_labels']:.3f}"),
-        (f"R-hat over {diag['num_chains']} chains: num_active_states / obs_log_lik",
-         f"{_rhat(rhat['num_active_states'])} / {_rhat(rhat['obs_log_lik'])}"),
+        (f"R-hat over {diag['num_chains']} chains: num_active_states / num_large_states (>= 1% "
+         "of frames) / obs_log_lik",
+         f"{_rhat(rhat['num_active_states'])} / {_rhat(rhat.get('num_large_states', 'nan'))} / "
+         f"{_rhat(rhat['obs_log_lik'])}"),
         ("epoch decoding accuracy (log)", f"{p['epoch_decode_accuracy']:.4f}"),
         ("E learned: smallest diagonal entry, largest off-diagonal",
          f"{min(E[i][i] for i in range(len(E))):.3f}, "

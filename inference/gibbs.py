@@ -46,6 +46,8 @@ __all__ = [
 
 _HYPERS = ("ibp_mass", "transition_concentration", "stickiness")
 # Per-draw diagnostics collected by fit_bphmm (fields of BPHMMState and of its SweepInfo).
+# A state is "large" in a draw when it holds at least this fraction of the observed frames.
+LARGE_STATE_FRACTION = 0.01
 _STATS = ("log_joint", "obs_log_lik", "num_active_states", "num_shared_features",
           "log_likelihood")
 
@@ -386,6 +388,8 @@ class BPHMMResult:
         sample_stats, label-invariant, so R-hat across chains means something: ``lp`` (log
         joint), ``obs_log_lik`` (log p(y | z, theta), which the eta terms of lp do not drown),
         ``num_active_states``, ``num_shared_features`` (used by >= 2 sequences),
+        ``num_large_states`` (states with >= 1% of the observed frames, so without the
+        transient ones),
         ``hamming_to_point`` (each draw's distance to :attr:`segmentation`), and per move the
         acceptance rate of the sweep (``<move>_accept_rate``, NaN when the move was not tried)
         and its tries.
@@ -407,6 +411,7 @@ class BPHMMResult:
         sample_stats = {"lp": st["log_joint"], "obs_log_lik": st["obs_log_lik"],
                         "num_active_states": st["num_active_states"],
                         "num_shared_features": st["num_shared_features"],
+                        "num_large_states": self.num_large_states,
                         "hamming_to_point": self.hamming_to_point,
                         "feature_flips": st["feature_flips"],
                         "hyper_accept_rate": st["hyper_accept_rate"]}
@@ -485,6 +490,24 @@ class BPHMMResult:
         return np.array([[normalised_hamming(point, z[c, d], self.mask)
                           for d in range(z.shape[1])] for c in range(z.shape[0])])
 
+    def num_states_above(self, fraction: float) -> np.ndarray:
+        """[C, S] number of states holding at least ``fraction`` of the observed frames in each
+        draw (label-invariant). Unlike ``num_active_states`` it ignores the short transient
+        states that come and go between behaviours, so its R-hat says whether chains agree on
+        the behaviours themselves."""
+        if not 0 < fraction <= 1:
+            raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        z = self.samples["states"][:, :, self.mask]  # [C, S, observed frames]
+        need = fraction * z.shape[-1]
+        return np.array([[int(np.sum(np.bincount(z[c, d].astype(np.int64)) >= need))
+                          for d in range(z.shape[1])] for c in range(z.shape[0])])
+
+    @cached_property
+    def num_large_states(self) -> np.ndarray:
+        """[C, S] states with at least 1% of the observed frames in each draw
+        (:meth:`num_states_above`), the count the BP-HMM benchmarks compare with the truth."""
+        return self.num_states_above(LARGE_STATE_FRACTION)
+
     def chain_log_posterior(self, num_draws: int = 10) -> np.ndarray:
         """[C, J] ``log p(y, F, z, h)`` at J = min(num_draws, draws) evenly spaced draws of
         each chain, the last included: :func:`inference.sweep.collapsed_log_posterior` (every
@@ -510,8 +533,8 @@ class BPHMMResult:
 
         import arviz as az
 
-        names = ("num_active_states", "obs_log_lik", "hamming_to_point", "num_shared_features",
-                 "lp")
+        names = ("num_active_states", "num_large_states", "obs_log_lik", "hamming_to_point",
+                 "num_shared_features", "lp")
         view = az.InferenceData(posterior=self.idata.sample_stats[list(names)])
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -60,11 +60,14 @@ def test_outputs_and_arviz(recovery):
 
     emission, y, z, res = recovery
     idata = res.idata
-    assert {"lp", "num_active_states", "obs_log_lik", "num_shared_features", "hamming_to_point",
+    assert {"lp", "num_active_states", "num_large_states", "obs_log_lik", "num_shared_features",
+            "hamming_to_point",
             "birth_accept_rate", "death_accept_rate", "split_accept_rate", "merge_accept_rate",
             "resplit_accept_rate", "hyper_accept_rate"} <= set(idata.sample_stats.data_vars)
     diag = res.diagnostics
-    assert set(diag["rhat"]) >= {"num_active_states", "obs_log_lik", "hamming_to_point"}
+    assert set(diag["rhat"]) >= {"num_active_states", "num_large_states", "obs_log_lik",
+                                 "hamming_to_point"}
+    assert np.all(res.num_large_states <= res.stats["num_active_states"])
     assert np.isfinite(diag["ess_bulk"]["obs_log_lik"])
     # The draws' states are close to the point estimate, and the point is a draw.
     assert idata.sample_stats["hamming_to_point"].min() == 0.0
@@ -101,6 +104,26 @@ def test_normalised_hamming():
     relab, order = relabel_first_appearance(np.array([[7, 7, 3], [9, 3, 3]]))
     np.testing.assert_array_equal(relab, [[0, 0, 1], [2, 1, 1]])
     np.testing.assert_array_equal(order, [7, 3, 9])
+
+
+def test_num_states_above_counts_observed_frames_per_draw():
+    from inference.gibbs import BPHMMResult
+
+    # 2 chains x 1 draw, 2 sequences x 10 frames; the last frame of sequence 1 is masked.
+    states = np.zeros((2, 1, 2, 10), np.int8)
+    states[0, 0, 0, :3] = 4  # 3 of 19 observed frames
+    states[0, 0, 1, 9] = 7  # masked: not counted
+    states[1, 0, 1, 5:9] = 2  # 4 frames
+    states[1, 0, 1, 4] = 3  # 1 frame
+    mask = np.ones((2, 10), bool)
+    mask[1, 9] = False
+    res = BPHMMResult(None, {"states": states}, {}, BPHMMConfig(num_features=8), mask)
+    np.testing.assert_array_equal(res.num_states_above(0.15), [[2], [2]])
+    np.testing.assert_array_equal(res.num_states_above(0.2), [[1], [2]])
+    np.testing.assert_array_equal(res.num_states_above(0.05), [[2], [3]])
+    np.testing.assert_array_equal(res.num_large_states, res.num_states_above(0.01))
+    with pytest.raises(ValueError, match="fraction must be in"):
+        res.num_states_above(0.0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -83,7 +83,8 @@ def test_mcmc_diagnostics_plots_statistics_the_chains_hold_constant():
     stats = {"num_active_states": np.full((C, M), 11),  # constant everywhere
              "obs_log_lik": rng.normal(size=(C, M)),  # varying
              "hamming_to_point": np.r_[np.zeros((1, M)), rng.random((C - 1, M))],  # one chain
-             "num_shared_features": rng.integers(5, 7, (C, M))}
+             "num_shared_features": rng.integers(5, 7, (C, M)),
+             "num_large_states": np.full((C, M), 6)}
     fit = SimpleNamespace(idata=az.from_dict(sample_stats=stats),
                           diagnostics={"rhat": dict.fromkeys(stats, 1.0),
                                        "ess_bulk": dict.fromkeys(stats, 10.0)})
