@@ -20,7 +20,8 @@ Stages (`STAGES`, also drawn as the `framework` figure):
    and writes the mapping to `figures/pipeline_labels.json`, which a user can edit and pass
    back with `--labels`;
 4. observation function: the ML rule's Monte Carlo confusion matrix with simultaneous
-   intervals (`inference.observation.observation_matrix`), read through the labels: the POMDP
+   intervals (`inference.observation.observation_matrix`), over one Gaussian per persistent
+   state for a new driver's frames (`learned_gaussians`), read through the labels: the POMDP
    lives on the designer's behaviours (a behaviour no learned state carries is unobservable),
    lanes and front vehicle are observed exactly (paper Sec. IV-B), so S = O = behaviours x
    lanes x front;
@@ -244,6 +245,53 @@ def state_gaussians(y, mask, segmentation, state_ids):
     return GaussianParams(np.asarray(means), np.asarray(covs))
 
 
+def new_driver_gaussians(y, mask, segmentation, state_ids, *, min_frames: int = 10):
+    """GaussianParams of each listed state for a frame of a new driver (recordings differ by
+    person), by a random-effects estimate over the recordings:
+
+    - mean: the average over the recordings of each recording's mean frame in the state;
+    - covariance: the state's within-recording covariance (pooled over its recordings) plus one
+      between-recording covariance shared by all states, the covariance of every (recording,
+      state) mean about its state's mean, pooled over states (degrees of freedom: pairs minus
+      states).
+
+    Pooling the frames instead (:func:`state_gaussians`) gives each state the spread of the
+    few drivers it saw: a state whose drivers happened to differ a lot gets a wide Gaussian
+    that wins the ML rule for a new driver's frames of other behaviours, and one seen from
+    drivers alike gets a narrow one (on the driver testbed, with the true segmentation, the
+    smallest diagonal entry of the new-driver confusion matrix goes from 0.14 to 0.68).
+    Recordings with fewer than `min_frames` frames of a state do not enter its estimates;
+    without two recordings of any state the between part is zero.
+    """
+    from models.emissions import GaussianParams
+
+    D = y.shape[-1]
+    means, within, deviations = [], [], []
+    for k in state_ids:
+        rec_means, scatter, count = [], np.zeros((D, D)), 0
+        for i in range(y.shape[0]):
+            frames = y[i][mask[i] & (segmentation[i] == k)]
+            if len(frames) >= min_frames:
+                rec_means.append(frames.mean(0))
+                centred = frames - rec_means[-1]
+                scatter += centred.T @ centred
+                count += len(frames) - 1
+        if not rec_means:
+            raise ValueError(f"state {k} has no recording with {min_frames} or more observed "
+                             f"frames")
+        rec_means = np.asarray(rec_means)
+        means.append(rec_means.mean(0))
+        within.append(scatter / max(count, 1))
+        if len(rec_means) > 1:
+            deviations.append(rec_means - means[-1])
+    between = np.zeros((D, D))
+    if deviations:
+        dev = np.concatenate(deviations)
+        between = dev.T @ dev / (len(dev) - len(deviations))
+    covs = np.asarray(within) + between + 1e-9 * np.eye(D)
+    return GaussianParams(np.asarray(means), covs)
+
+
 def measured_confusion(key, params, standardiser, num_behaviours, num_samples, config):
     """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo)."""
     import jax
@@ -263,6 +311,17 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     return C
 
 
+# A learned state enters S_D only with at least this share of the observed frames (the count
+# of states that the BP-HMM benchmarks compare with the truth, inference.gibbs
+# LARGE_STATE_FRACTION).
+MIN_STATE_SHARE = 0.01
+
+
+def left_out_states(dwell, persistent):
+    """Ids of the learned states used somewhere but left out of S_D (:func:`fit_states`)."""
+    return np.setdiff1d(np.flatnonzero(np.asarray(dwell) > 0), persistent)
+
+
 def fit_states(key, y, mask, s: dict, epoch_frames: int):
     """BP-HMM fit at the scale settings `s` and the persistent learned states.
 
@@ -275,10 +334,11 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     everything returned besides it is in frames. `s["sampler"]` (optional): other
     `BPHMMConfig` fields of the fit (benchmarks/chain_modes.py's experiments). Returns (fit,
     bp_config, segmentation `[N, T]`, num_ids, mean dwell per id in frames, persistent state
-    ids): a POMDP state must persist across decisions, so learned states whose runs are
-    shorter than one decision epoch (`epoch_frames` frames) on average (transition poses
-    between behaviours) are left out of S_D; their frames are decoded into the persistent
-    states.
+    ids): a POMDP state must persist across decisions and recur, so learned states whose runs
+    are shorter than one decision epoch (`epoch_frames` frames) on average (transition poses
+    between behaviours) or that hold less than `MIN_STATE_SHARE` of the observed frames (a
+    run or two of one demonstration, whose rows of T and E no log would estimate) are left out
+    of S_D; their frames are decoded into the persistent states.
     """
     from inference.gibbs import fit_bphmm
     from inference.segmentation import mean_dwell
@@ -303,10 +363,13 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     # frame).
     num_ids = int(segmentation.max()) + 1
     dwell = mean_dwell(segmentation, mask, num_ids)
-    persistent = np.flatnonzero(dwell >= epoch_frames)
+    share = np.bincount(segmentation[mask], minlength=num_ids) / max(int(mask.sum()), 1)
+    persistent = np.flatnonzero((dwell >= epoch_frames) & (share >= MIN_STATE_SHARE))
     if len(persistent) == 0:
-        raise RuntimeError(f"no learned state persists for one decision epoch (mean runs "
-                           f"{np.round(dwell, 1).tolist()} frames); run the sampler longer")
+        raise RuntimeError(f"no learned state persists for one decision epoch with at least "
+                           f"{MIN_STATE_SHARE:.0%} of the observed frames (mean runs "
+                           f"{np.round(dwell, 1).tolist()} frames, shares "
+                           f"{np.round(share, 4).tolist()}); run the sampler longer")
     return fit, bp_config, segmentation, num_ids, dwell, persistent
 
 
@@ -315,10 +378,12 @@ def learned_gaussians(fit, bp_config, y, mask, segmentation, persistent, *,
     """One Gaussian per persistent state, for the paper's ML decision rule on single frames.
 
     With Gaussian emissions fitted to frames (block_frames = 1) they are the learned emission
-    parameters; otherwise they are the mean and covariance of the frames each persistent
-    state was assigned: VAR likelihoods need the lagged frames, so they cannot decode a single
-    frame, and a Gaussian fitted to block averages describes averages of `block_frames` frames
-    (a smaller spread), not frames.
+    parameters; otherwise they are estimated from the frames each persistent state was
+    assigned: VAR likelihoods need the lagged frames, so they cannot decode a single frame, and
+    a Gaussian fitted to block averages describes averages of `block_frames` frames (a smaller
+    spread), not frames. With sequence offsets (recordings of different people) that estimate
+    is for a new driver's frames (:func:`new_driver_gaussians`); without them the frames are
+    pooled (:func:`state_gaussians`), as the model assumes the recordings alike.
     """
     from models.emissions import GaussianParams
 
@@ -329,6 +394,8 @@ def learned_gaussians(fit, bp_config, y, mask, segmentation, persistent, *,
         inflate = 1.0 if c is None else 1.0 + 1.0 / c
         return GaussianParams(np.asarray(learned.mean)[persistent],
                               inflate * np.asarray(learned.cov)[persistent])
+    if bp_config.sequence_effects is not None:
+        return new_driver_gaussians(y, mask, segmentation, persistent)
     return state_gaussians(y, mask, segmentation, persistent)
 
 
@@ -537,8 +604,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                        "states; edit and rerun with --labels this_file",
             "labels": {str(int(k)): driving.BEHAVIOURS[int(b)]
                        for k, b in zip(persistent, labels)},
-            "transient_states": [int(k) for k in np.flatnonzero((dwell > 0)
-                                                                & (dwell < config.epoch_frames))]})
+            "transient_states": [int(k) for k in left_out_states(dwell, persistent)]})
     one_to_one = K == nb and len(set(labels.tolist())) == nb
     index_of = np.full(num_ids, -1)
     index_of[persistent] = np.arange(K)
@@ -627,7 +693,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "transient_states": {str(int(k)): {
             "mean_dwell_frames": float(dwell[k]),
             "frame_share": float(np.mean(segmentation[demos.mask] == k))}
-                             for k in np.flatnonzero((dwell > 0) & (dwell < config.epoch_frames))},
+                             for k in left_out_states(dwell, persistent)},
         "hamming": hamming,
         # Frames whose learned state's label is not the true behaviour (transient states carry
         # no label and count as wrong): what the POMDP, which lives on labels, sees.
@@ -1103,7 +1169,7 @@ def run_data_pipeline(data_path: Path, *, scale: str = "default", seed: int = 0,
     fit, bp_config, segmentation, num_ids, dwell, persistent = fit_states(
         keys["fit"], y, rec.mask, s, F)
     K_all, K = int(fit.num_states), len(persistent)
-    transient = np.flatnonzero((dwell > 0) & (dwell < F))
+    transient = left_out_states(dwell, persistent)
     _stage(f"BP-HMM: {K_all} states ({K} persistent)", t0)
 
     if labels_path is not None:

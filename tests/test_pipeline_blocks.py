@@ -55,6 +55,66 @@ def test_block_frames_one_fits_the_frames(monkeypatch):
     assert dwell.tolist() == [7.0] and persistent.tolist() == [0]
 
 
+def test_a_rare_state_stays_out_of_the_persistent_states(monkeypatch):
+    # State 1 holds one run of 2 of 300 frames: as long as an epoch, but under 1% of frames.
+    labels = np.zeros((1, 300), int)
+    labels[0, 100:102] = 1
+    _fake_sampler(monkeypatch, labels)
+    y = np.zeros((1, 300, 1))
+    s = pipeline.scale_settings("tiny", block_frames=1)
+    _, _, _, _, dwell, persistent = pipeline.fit_states(None, y, np.ones((1, 300), bool), s, 2)
+    assert dwell.tolist() == [149.0, 2.0] and persistent.tolist() == [0]
+    assert pipeline.left_out_states(dwell, persistent).tolist() == [1]
+    labels[0, 100:104] = 1  # 4 of 300 frames: over 1%, kept
+    _, _, _, _, _, persistent = pipeline.fit_states(None, y, np.ones((1, 300), bool), s, 2)
+    assert persistent.tolist() == [0, 1]
+
+
+def test_new_driver_gaussians_by_hand():
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(3, 40, 2))
+    seg = np.zeros((3, 40), int)
+    seg[:2, 20:] = 1
+    seg[2, 35:] = 1  # recording 2: 5 frames of state 1 (< min_frames: left out of state 1)
+    mask = np.ones((3, 40), bool)
+    mask[0, :3] = False
+    got = pipeline.new_driver_gaussians(y, mask, seg, [0, 1], min_frames=10)
+    rec = {k: [y[i][mask[i] & (seg[i] == k)] for i in range(3)
+               if np.sum(mask[i] & (seg[i] == k)) >= 10] for k in (0, 1)}
+    assert [len(rec[0]), len(rec[1])] == [3, 2]
+    means = {k: np.mean([f.mean(0) for f in rec[k]], 0) for k in (0, 1)}
+    within = {k: sum((f - f.mean(0)).T @ (f - f.mean(0)) for f in rec[k])
+              / sum(len(f) - 1 for f in rec[k]) for k in (0, 1)}
+    dev = np.array([f.mean(0) - means[k] for k in (0, 1) for f in rec[k]])
+    between = dev.T @ dev / (len(dev) - 2)
+    np.testing.assert_allclose(got.mean, [means[0], means[1]])
+    np.testing.assert_allclose(got.cov, [within[0] + between, within[1] + between], atol=1e-8)
+    with pytest.raises(ValueError, match="state 7 has no recording with 10 or more"):
+        pipeline.new_driver_gaussians(y, mask, seg, [0, 7])
+
+
+def test_new_driver_gaussians_recover_a_random_effects_law():
+    """Recordings = drivers: frame = state mean + driver offset (shared law) + noise."""
+    rng = np.random.default_rng(1)
+    R, K, n, D = 40, 3, 400, 2
+    mu = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+    within_sd = np.array([[0.3, 0.5], [0.6, 0.2], [0.4, 0.4]])
+    between_sd = np.array([1.0, 0.5])
+    offsets = rng.normal(size=(R, K, D)) * between_sd
+    y = mu[None, :, None] + offsets[:, :, None] + rng.normal(size=(R, K, n, D)) * \
+        within_sd[None, :, None]
+    y = y.reshape(R, K * n, D)
+    seg = np.repeat(np.arange(K), n)[None].repeat(R, 0)
+    got = pipeline.new_driver_gaussians(y, np.ones(seg.shape, bool), seg, range(K))
+    # Tolerances: 4 standard errors. Means: sd between / sqrt(R); the between variance
+    # estimate has (R K - K) degrees of freedom, the within ones R (n - 1).
+    np.testing.assert_allclose(got.mean, mu, atol=4 * between_sd.max() / np.sqrt(R))
+    var = np.diagonal(got.cov, axis1=1, axis2=2)
+    truth = within_sd**2 + between_sd**2
+    se = np.sqrt(2 / (R * K - K)) * between_sd**2 + np.sqrt(2 / (R * (n - 1))) * within_sd**2
+    assert np.all(np.abs(var - truth) < 4 * se), (var, truth)
+
+
 def test_block_frames_setting_and_option_are_validated():
     for scale, s in pipeline.SCALE_SETTINGS.items():
         assert isinstance(s["block_frames"], int) and s["block_frames"] >= 1, scale
