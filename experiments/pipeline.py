@@ -260,8 +260,9 @@ def new_driver_gaussians(y, mask, segmentation, state_ids, *, min_frames: int = 
     that wins the ML rule for a new driver's frames of other behaviours, and one seen from
     drivers alike gets a narrow one (on the driver testbed, with the true segmentation, the
     smallest diagonal entry of the new-driver confusion matrix goes from 0.14 to 0.68).
-    Recordings with fewer than `min_frames` frames of a state do not enter its estimates;
-    without two recordings of any state the between part is zero.
+    Recordings with fewer than `min_frames` frames of a state do not enter its estimates (a
+    state no recording shows that long is estimated from its frames pooled); without two
+    recordings of any state the between part is zero.
     """
     from models.emissions import GaussianParams
 
@@ -276,9 +277,14 @@ def new_driver_gaussians(y, mask, segmentation, state_ids, *, min_frames: int = 
                 centred = frames - rec_means[-1]
                 scatter += centred.T @ centred
                 count += len(frames) - 1
-        if not rec_means:
-            raise ValueError(f"state {k} has no recording with {min_frames} or more observed "
-                             f"frames")
+        if not rec_means:  # short visits only: one pooled estimate, no deviation
+            frames = y[mask & (segmentation == k)]
+            if len(frames) < 2:
+                raise ValueError(f"state {k} has {len(frames)} observed frame(s); its "
+                                 f"Gaussian needs 2 or more")
+            rec_means = [frames.mean(0)]
+            centred = frames - rec_means[0]
+            scatter, count = centred.T @ centred, len(frames) - 1
         rec_means = np.asarray(rec_means)
         means.append(rec_means.mean(0))
         within.append(scatter / max(count, 1))

@@ -89,7 +89,12 @@ def test_new_driver_gaussians_by_hand():
     between = dev.T @ dev / (len(dev) - 2)
     np.testing.assert_allclose(got.mean, [means[0], means[1]])
     np.testing.assert_allclose(got.cov, [within[0] + between, within[1] + between], atol=1e-8)
-    with pytest.raises(ValueError, match="state 7 has no recording with 10 or more"):
+    # A state no recording shows for min_frames frames: its frames pooled.
+    short = pipeline.new_driver_gaussians(y, mask, seg, [1], min_frames=30)
+    pooled = pipeline.state_gaussians(y, mask, seg, [1])
+    np.testing.assert_allclose(short.mean, pooled.mean)
+    np.testing.assert_allclose(short.cov, pooled.cov, atol=1e-8)
+    with pytest.raises(ValueError, match="state 7 has 0 observed frame"):
         pipeline.new_driver_gaussians(y, mask, seg, [0, 7])
 
 
