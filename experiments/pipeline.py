@@ -151,10 +151,10 @@ SCALE_SETTINGS = {
     # two chains keep one state that is console for two drivers and phone for the other two
     # (the chains' collapsed log posteriors 21174 / 21169 / 21037 / 21168 against 20967 /
     # 21161 / 21145 / 20966); they still differ in the transient states of the travel blocks.
-    # At travel_s = 0.1 (2026-12-24, chain_modes.py --testbed travel_s=0.1) they reach a mode
-    # of higher collapsed posterior that holds driver 3's mirror in the console state (driver
-    # 3 has no console; the state's offsets cover both): Hamming 0.080, against 0.039
-    # without re-splits. The model prefers it; the offsets' prior shape is the limit.
+    # At travel_s = 0.1 (2026-12-24, chain_modes.py --testbed travel_s=0.1) the best of the
+    # four chains holds driver 3's mirror in the console state (driver 3 has no console; the
+    # state's offsets cover both): Hamming 0.080, against 0.039 without re-splits, whose best
+    # chain scored higher (mean collapsed log posterior 23303 against 23272).
     "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
