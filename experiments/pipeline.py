@@ -263,7 +263,8 @@ def new_driver_gaussians(y, mask, segmentation, state_ids, *, min_frames: int = 
     few drivers it saw: a state whose drivers happened to differ a lot gets a wide Gaussian
     that wins the ML rule for a new driver's frames of other behaviours, and one seen from
     drivers alike gets a narrow one (on the driver testbed, with the true segmentation, the
-    smallest diagonal entry of the new-driver confusion matrix goes from 0.14 to 0.68).
+    smallest diagonal entry of the new-driver confusion matrix goes from 0.14 to 0.68:
+    benchmarks/new_driver_decoder.py).
     Recordings with fewer than `min_frames` frames of a state do not enter its estimates (a
     state no recording shows that long is estimated from its frames pooled); without two
     recordings of any state the between part is zero.
