@@ -110,6 +110,27 @@ chains is the transient states of the travel blocks, which set num_active_states
 (*: a first version of the move, whose proposal was the split's two-part mixture, each split
 scored under both parts; the move now uses the 2-means launch alone, at half the cost.)
 
+Re-splits on and off at two seeds (2026-12-24, default scale; R-hat of num_active_states /
+num_large_states (states with >= 1% of the blocks) / obs_log_lik; the seed-0 rows without
+re-splits are A and C above, whose num_large_states was not printed then)::
+
+    | seed, data         | re-splits | R-hat              | Hamming | chains' log posterior      |
+    | 0, default         | 2         | 1.86 / 2.93 / 2.03 | 0.108   | 21174, 21169, 21037, 21168 |
+    | 0, default         | 0         | 1.24 / -    / 2.26 | 0.108   | 20967, 21161, 21145, 20966 |
+    | 0, travel_s=0.1    | 2         | 1.62 / 2.28 / 1.74 | 0.080   | 23149, 23272, 23267, 23259 |
+    | 0, travel_s=0.1    | 0         | 1.96 / -    / 1.27 | 0.039   | 23093, 23128, 23303, 23236 |
+    | 1, default         | 2         | 3.93 / 2.49 / 2.30 | 0.112   | 20077, 19814, 20031, 20102 |
+    | 1, default         | 0         | 3.09 / 1.15 / 1.46 | 0.110   | 20083, 20114, 20102, 20058 |
+    | 1, travel_s=0.1    | 2         | 2.25 / 3.74 / 1.29 | 0.038   | 21760, 21808, 21779, 21739 |
+    | 1, travel_s=0.1    | 0         | 1.95 / 2.11 / 1.68 | 0.042   | 21769, 21734, 21612, 21806 |
+
+No setting reaches R-hat 1.1, and re-splits do not help consistently: the chains' mean log
+posterior is higher with them in three of the four pairs, lower at seed 1 on the default
+data, where one chain stays 290 nats below the others. At seed 0 with 0.1 s of travel the best
+chain with re-splits holds driver 3's mirror in the console state (driver 3 has no console),
+Hamming 0.080. The travel states each hold more than 1% of the blocks at 0.4 s of travel, so
+num_large_states does not leave them out there.
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
 (--set: any BPHMMConfig field of the fit; --testbed: any TestbedConfig field of the data)
