@@ -836,10 +836,8 @@ def mcmc_diagnostics(fit):
     constant = [n for n in names if np.ptp(np.asarray(stats[n])) == 0]
     varying = [n for n in names if n not in constant]
     diag = fit.diagnostics
-    # One figure: a trace row per statistic, then their rank plots in the last row.
-    cols = max(2, len(names))
-    fig, axes = plt.subplots(len(names) + 1, cols, figsize=(5 * cols, 2.6 * (len(names) + 1)),
-                             squeeze=False)
+    # One row per statistic: density and trace (arviz's trace plot), then its rank plot.
+    fig, axes = plt.subplots(len(names), 3, figsize=(15, 2.6 * len(names)), squeeze=False)
     # Densities per chain, except for a float statistic that some chain holds constant (no
     # density to estimate there): its density is over all chains together.
     def chain_constant(n):
@@ -854,7 +852,7 @@ def mcmc_diagnostics(fit):
                           axes=axes[rows, :2], compact=True, combined=combined)
     if varying:
         az.plot_rank(az.InferenceData(posterior=stats[varying]), var_names=varying,
-                     ax=axes[-1, :len(varying)])
+                     ax=axes[[names.index(n) for n in varying], 2])
     for name in constant:
         i = names.index(name)
         value = float(np.asarray(stats[name]).flat[0])
@@ -863,12 +861,11 @@ def mcmc_diagnostics(fit):
         axes[i, 0].set_axis_off()
         axes[i, 1].plot(np.asarray(stats[name]).T)
         axes[i, 1].set_xlabel("draw")
-    for ax, name in zip(axes[:-1, 0], names):
+        axes[i, 2].set_axis_off()
+    for ax, name in zip(axes[:, 0], names):
         if name in varying:
             ax.set_title(f"{name}  (R-hat {diag['rhat'][name]:.3f}, "
                          f"ESS {diag['ess_bulk'][name]:.0f})", fontsize=9)
-    for ax in list(axes[:-1, 2:].ravel()) + list(axes[-1, len(varying):]):
-        ax.set_axis_off()
     fig.tight_layout()
     return fig, diag
 
