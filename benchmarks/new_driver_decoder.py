@@ -55,8 +55,8 @@ def main(argv=None):
 
     config = driving.TestbedConfig()
     s = pipeline.scale_settings(args.scale)
-    names = ("demo", "fit", "obs", "truth", "log", "plan", "plan_true", "calib")
-    keys = dict(zip(names, jax.random.split(jax.random.PRNGKey(args.seed), 8)))
+    keys = dict(zip(pipeline.RUN_KEYS, jax.random.split(jax.random.PRNGKey(args.seed),
+                                                        len(pipeline.RUN_KEYS))))
     demos = driving.demonstrations(keys["demo"], config, s["num_sequences"], s["num_frames"])
     y, standardiser = standardise(demos.y, demos.mask)
     y = np.where(demos.mask[..., None], y, 0.0)
@@ -71,8 +71,9 @@ def main(argv=None):
 
     pooled = pipeline.state_gaussians(y, demos.mask, demos.behaviour, range(nb))
     new = pipeline.new_driver_gaussians(y, demos.mask, demos.behaviour, range(nb))
-    settled = frames[:m, -12:][log.mask[:m, -12:]]
-    labels = np.repeat(log.behaviour[:m, None], 12, 1)[log.mask[:m, -12:]]
+    last = 12  # frames at each annotated epoch's end: the pose held (travel is over)
+    settled = frames[:m, -last:][log.mask[:m, -last:]]
+    labels = np.repeat(log.behaviour[:m, None], last, 1)[log.mask[:m, -last:]]
     adapted = GaussianParams(np.stack([settled[labels == b].mean(0) for b in range(nb)]),
                              new.cov)
     print(f"seed {args.seed}, scale {args.scale}; behaviours {driving.BEHAVIOURS}")

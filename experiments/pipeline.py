@@ -322,12 +322,6 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     return C
 
 
-# A learned state enters S_D only with at least this share of the observed frames (the count
-# of states that the BP-HMM benchmarks compare with the truth, inference.gibbs
-# LARGE_STATE_FRACTION).
-MIN_STATE_SHARE = 0.01
-
-
 def left_out_states(dwell, persistent):
     """Ids of the learned states used somewhere but left out of S_D (:func:`fit_states`)."""
     return np.setdiff1d(np.flatnonzero(np.asarray(dwell) > 0), persistent)
@@ -347,11 +341,12 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     bp_config, segmentation `[N, T]`, num_ids, mean dwell per id in frames, persistent state
     ids): a POMDP state must persist across decisions and recur, so learned states whose runs
     are shorter than one decision epoch (`epoch_frames` frames) on average (transition poses
-    between behaviours) or that hold less than `MIN_STATE_SHARE` of the observed frames (a
-    run or two of one demonstration, whose rows of T and E no log would estimate) are left out
-    of S_D; their frames are decoded into the persistent states.
+    between behaviours) or that hold less than 1% of the observed frames (a run or two of one
+    demonstration, whose rows of T and E no log would estimate; the large states of
+    `inference.gibbs.LARGE_STATE_FRACTION`) are left out of S_D; their frames are decoded into
+    the persistent states.
     """
-    from inference.gibbs import fit_bphmm
+    from inference.gibbs import LARGE_STATE_FRACTION, fit_bphmm
     from inference.segmentation import mean_dwell
     from models.bphmm import BPHMMConfig
     from models.recordings import block_average, expand_blocks
@@ -375,10 +370,10 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     num_ids = int(segmentation.max()) + 1
     dwell = mean_dwell(segmentation, mask, num_ids)
     share = np.bincount(segmentation[mask], minlength=num_ids) / max(int(mask.sum()), 1)
-    persistent = np.flatnonzero((dwell >= epoch_frames) & (share >= MIN_STATE_SHARE))
+    persistent = np.flatnonzero((dwell >= epoch_frames) & (share >= LARGE_STATE_FRACTION))
     if len(persistent) == 0:
         raise RuntimeError(f"no learned state persists for one decision epoch with at least "
-                           f"{MIN_STATE_SHARE:.0%} of the observed frames (mean runs "
+                           f"{LARGE_STATE_FRACTION:.0%} of the observed frames (mean runs "
                            f"{np.round(dwell, 1).tolist()} frames, shares "
                            f"{np.round(share, 4).tolist()}); run the sampler longer")
     return fit, bp_config, segmentation, num_ids, dwell, persistent
@@ -570,6 +565,10 @@ def session_stage(log, standardiser, params, labels, num_behaviours: int, annota
                                              != log.behaviour[cal][cal_ok]))}
 
 
+# The random streams of one run, split from the seed in this order.
+RUN_KEYS = ("demo", "fit", "obs", "truth", "log", "plan", "plan_true", "calib")
+
+
 def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | None = None,
                  out_dir: Path = FIGURES, block_frames: int | None = None) -> tuple[dict, dict]:
     """Run every stage; return (report, extras), extras holding what the figures need.
@@ -585,8 +584,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
 
     s = scale_settings(scale, block_frames)
     config = driving.TestbedConfig()
-    keys = dict(zip(("demo", "fit", "obs", "truth", "log", "plan", "plan_true", "calib"),
-                    jax.random.split(jax.random.PRNGKey(seed), 8)))
+    keys = dict(zip(RUN_KEYS, jax.random.split(jax.random.PRNGKey(seed), len(RUN_KEYS))))
     t0 = [time.perf_counter()]
 
     demos = driving.demonstrations(keys["demo"], config, s["num_sequences"], s["num_frames"])
