@@ -8,7 +8,12 @@ tempo). Versions, all VAR(1) at L = ``--features``, measured in the same run:
   ``ar_bias=True`` became it, on this benchmark's evidence);
 * ``bias``: ``BPHMMConfig(emission="ar")``, an intercept per state (the default);
 * ``offsets``: with an intercept and each recording's own offsets of it
-  (``sequence_effects=1``, the concentration c resampled, Gamma(1, 1) hyperprior);
+  (``sequence_effects=1``, the concentration c resampled, Gamma(1, 1) hyperprior), whose
+  births then fit windows of similar frames half the time (``birth_similar_weight``'s
+  default with offsets);
+* ``offsets_contiguous``: ``offsets`` with births fitted to runs of frames only
+  (``birth_similar_weight=0``, the sampler before 2026-12-24); ``bias_similar``: ``bias``
+  with windows of similar frames half the time;
 * ``bias_runs``, ``offsets_runs``: ``bias`` and ``offsets`` with the split proposal's run
   allocation (``split_merge_max_runs=64``; ``inference.split_merge._allocate_runs``);
 * ``bias_resplits``, ``offsets_resplits``: with two re-split tries a sweep
@@ -22,7 +27,9 @@ split-merge moves reach Hamming 0.2-0.35 on the real recordings (Hughes et al. 2
 2014); these data are generated, so the numbers compare versions, not papers.
 
 Measured (``--seeds 3``, defaults otherwise; 2-core CPU shared with other jobs, 3-6 min a
-run; R-hat is the largest over the seeds). Today's sampler, whose split-merge allocation
+run; R-hat is the largest over the seeds). The tables before the one on birth windows were
+measured with births fitted to runs of frames only, so their ``offsets`` rows are today's
+``offsets_contiguous``. Today's sampler, whose split-merge allocation
 weighs each sequence's options by the collapsed predictive of its frames (with offsets, at
 each recording's own offsets; ``inference.split_merge``), with the point segmentation from the
 chain with the higher collapsed log posterior (``BPHMMResult.point_from="best_chain"``), then
@@ -63,6 +70,20 @@ Two seeds gain (3 and 1 fewer states), one loses, the mean is unchanged, and a f
 1.2-1.3x as long (182 -> 219, 217 -> 266, 223 -> 297 s): re-splits stay off by default; the
 driver testbed, where they join the chains' behaviours, uses them
 (``experiments/pipeline.py``).
+
+Birth windows of similar frames (``birth_similar_weight``, ``inference.sweep.
+_similar_window``; 2026-12-24, ``--seeds 3``, by ``one_run`` with the same keys; the
+``offsets_contiguous`` row is the first table's ``offsets``, the ``bias`` row its ``bias``)::
+
+    | offsets_contiguous | 17/21/13 (12/12/12)  | 0.181/0.272/0.088   | 0.180 | 2.54 / 2.46      |
+    | offsets            | 14/19/13 (12/12/12)  | 0.118/0.199/0.091   | 0.136 | 4.20 / 2.21      |
+    | bias               | 19/22/16 (12/12/12)  | 0.254/0.291/0.164   | 0.236 | 8.48 / 1.82      |
+    | bias_similar       | 20/24/- (12/12/-)    | 0.282/0.338/-       | -     | 23.1 / 1.26      |
+
+With offsets they remove 3 and 2 of the extra states at seeds 0 and 1 and leave seed 2 as
+it was; without offsets they add states (seed 2 not run): a recording's nearest frames are
+mostly that person's version of an exercise, and a state born from them is a per-person
+state. So the default is 0.5 with offsets and 0 without. The chains still disagree (R-hat).
 
 With offsets the more probable chain is the farther from the truth at seeds 0 and 1 (c
 learned at ~0.01 lets the offsets absorb differences between exercises), so following the
@@ -112,7 +133,8 @@ persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.
 
 Usage: python -m benchmarks.bench_exercise [--seeds 3] [--warmup 300] [--samples 200]
        [--chains 2] [--features 30] [--versions no_bias,bias,offsets] [--quick]
-       (versions: no_bias, bias, offsets, bias_runs, offsets_runs)
+       (versions: no_bias, bias, offsets, offsets_contiguous, bias_similar, bias_runs,
+       offsets_runs, bias_resplits, offsets_resplits)
 """
 
 from __future__ import annotations
@@ -132,6 +154,9 @@ VERSIONS = {
     "no_bias": {"ar_bias": False},
     "bias": {},
     "offsets": {"ar_bias": True, "sequence_effects": 1.0, "resample_sequence_effects": True},
+    "offsets_contiguous": {"ar_bias": True, "sequence_effects": 1.0,
+                           "resample_sequence_effects": True, "birth_similar_weight": 0.0},
+    "bias_similar": {"birth_similar_weight": 0.5},
     # With the split proposal's run allocation (off by default).
     "bias_runs": {"split_merge_max_runs": 64},
     "offsets_runs": {"ar_bias": True, "sequence_effects": 1.0, "resample_sequence_effects": True,

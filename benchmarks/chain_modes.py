@@ -80,6 +80,9 @@ offsets are linear in the per-sequence statistics); a move that gives a sequence
 did not use then proposes that offset from the frames, with its density in the acceptance
 ratio. Not built yet.
 
+Every table before the last was measured with births fitted to runs of frames only (today
+``--set birth_similar_weight=0.0``; the default with sequence offsets is now 0.5).
+
 Measured 2026-12-23 (seed 0, default scale, 4 chains; ``--testbed`` changes the data, the
 Hamming's part within one block of a true switch printed beside it):
 
@@ -130,6 +133,28 @@ data, where one chain stays 290 nats below the others. At seed 0 with 0.1 s of t
 chain with re-splits holds driver 3's mirror in the console state (driver 3 has no console),
 Hamming 0.080. The travel states each hold more than 1% of the blocks at 0.4 s of travel, so
 num_large_states does not leave them out there.
+
+Births from windows of similar frames (``birth_similar_weight``: 0 before, 0.5 now, the
+default with sequence offsets; 2026-12-24, the pipeline's two re-splits unless said)::
+
+    | seed, data             | similar | R-hat              | Hamming | chains' log posterior      |
+    | 0, default             | 0       | 1.86 / 2.93 / 2.03 | 0.108   | 21174, 21169, 21037, 21168 |
+    | 0, default             | 0.5     | 3.55 / 2.99 / 1.34 | 0.109   | 21174, 21169, 21171, 21195 |
+    | 1, default             | 0       | 3.93 / 2.49 / 2.30 | 0.112   | 20077, 19814, 20031, 20102 |
+    | 1, default             | 0.5     | 4.54 / nan  / 1.73 | 0.113   | 19972, 20061, 20065, 19869 |
+    | 0, travel_s=0.1        | 0       | 1.62 / 2.28 / 1.74 | 0.080   | 23149, 23272, 23267, 23259 |
+    | 0, travel_s=0.1        | 0.5     | 1.63 / 2.04 / 1.36 | 0.039   | 23149, 23187, 23233, 23216 |
+    | 0, travel_s=0.1, no rs | 0       | 1.96 / 3.67 / 1.27 | 0.039   | 23093, 23128, 23303, 23236 |
+    | 0, travel_s=0.1, no rs | 0.5     | 2.66 / 2.78 / 1.42 | 0.034   | 23092, 23173, 23102, 23230 |
+
+(nan: the number of large states never varies, within or between the chains; "no rs": no
+re-splits.) With 0.1 s of travel and the pipeline's re-splits, the best chain no longer holds
+driver 3's mirror in the console state: Hamming 0.039 against 0.080, inside issue 10's 0.05
+again. obs_log_lik's R-hat falls in three of the four pairs (2.03 -> 1.34, 2.30 -> 1.73,
+1.74 -> 1.36), and at seed 0 on the default data the four chains end within 26 nats of one
+another (137 before). But the number of transient states differs as much or more between the
+chains (num_active_states), at seed 1 the best chain is lower, and the default profile's
+Hamming is unchanged: no setting reaches R-hat 1.1.
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]

@@ -580,6 +580,30 @@ def _window(key, i, data, max_width):
             & data.mask)
 
 
+def _similar_window(key, i, data, max_width):
+    """Sequence i's usable frames nearest to an anchor frame in data space: the anchor
+    uniform among them, the distance Euclidean after scaling each dimension by its standard
+    deviation over those frames, as many frames as a length log-uniform on
+    [min(10, max_width), max_width] (at most the usable frames). A behaviour that recurs in
+    short visits (a transition pose, a glance) is scattered in time, so no contiguous window
+    holds it; this one does. It depends on the data alone, not on the state."""
+    y, usable = data.y[i], data.usable[i]
+    k_anchor, k_len = jax.random.split(key)
+    anchor = jax.random.categorical(k_anchor, jnp.where(usable, 0.0, -jnp.inf))
+    n = jnp.maximum(jnp.sum(usable), 1)
+    w = usable[:, None].astype(y.dtype)
+    mean = jnp.sum(w * y, 0) / n
+    scale = jnp.sqrt(jnp.sum(w * (y - mean) ** 2, 0) / n) + jnp.finfo(y.dtype).eps
+    dist = jnp.sum(((y - y[anchor]) / scale) ** 2, -1)
+    dist = jnp.where(usable, dist, jnp.inf)
+    hi = min(max_width, y.shape[0])
+    lo = min(10, hi)
+    width = jnp.floor(lo * (hi / lo) ** jax.random.uniform(k_len)).astype(jnp.int32)
+    width = jnp.clip(jnp.minimum(width, n), 1, hi)
+    nearest = -lax.top_k(-dist, hi)[0]  # ascending; a full sort costs ~40x more on CPU
+    return usable & (dist <= nearest[width - 1])
+
+
 def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, compact=True):
     """One birth or death proposal for sequence i (Fox et al. 2014, section 5), z summed out.
 
@@ -592,7 +616,9 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, co
     * Birth (probability 1/2): k uniform among the ``n_free`` features no sequence uses,
       ``theta_k' ~ q = rho prior + (1 - rho) post_W``, where ``post_W`` is the conjugate
       posterior given a random window W of sequence i (its statistics times
-      ``birth_sharpness``), and ``rho = birth_prior_weight``.
+      ``birth_sharpness``), and ``rho = birth_prior_weight``. W is a run of consecutive
+      frames (:func:`_window`) or, with probability ``birth_similar_weight``, the frames
+      nearest a random anchor in data space (:func:`_similar_window`).
     * Death (probability 1/2): k uniform among the ``n_unique`` features only i uses; the
       reverse birth draws theta_k from q, so q enters the ratio at the current theta_k. With the
       prior in the mixture, q(theta_k) >= rho prior(theta_k): a feature that explains nothing
@@ -632,8 +658,22 @@ def _birth_death_one(key, i, carry, eta, data, prior1, fam, config, ibp_mass, co
     prior_i = prior1 if offsets is None else fam.family.sequence_prior(prior1, c)
     y_i, mask_i = data.y[i][None], data.mask[i][None]
     # Statistics of sequence i's window only: the other sequences would add zeros, N times over.
-    window = _window(k_win, i, data, config.birth_window)[i][None]
-    stats = fam.stats(y_i, window, jnp.zeros_like(mask_i, jnp.int32), 1)
+    def run_stats():
+        window = _window(k_win, i, data, config.birth_window)[i][None]
+        return fam.stats(y_i, window, jnp.zeros_like(mask_i, jnp.int32), 1)
+
+    similar_weight = config.birth_similar_probability()
+    if similar_weight > 0:  # fold_in(k_win, 2): _window splits k_win in two
+        k_kind, k_near = jax.random.split(jax.random.fold_in(k_win, 2))
+
+        def similar_stats():  # chosen through z, so that the mask keeps their lags (VAR)
+            near = _similar_window(k_near, i, data, config.birth_window)[None]
+            return fam.stats(y_i, mask_i, jnp.where(near, 0, 1).astype(jnp.int32), 1)
+
+        similar = jax.random.uniform(k_kind, dtype=dtype) < similar_weight
+        stats = lax.cond(similar, similar_stats, run_stats)
+    else:
+        stats = run_stats()
     stats = jax.tree.map(lambda a: a * config.birth_sharpness, stats)
     post = fam.posterior(prior_i, stats)
     rho = config.birth_prior_weight

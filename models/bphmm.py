@@ -145,6 +145,14 @@ class BPHMMConfig:
       num_birth_proposals: birth/death proposals per sequence per sweep.
       birth_window: the longest data window a birth proposal is fitted to; each proposal's
         window length is log-uniform on [min(10, birth_window), birth_window].
+      birth_similar_weight: probability that a birth proposal's window is, instead of a run
+        of consecutive frames, the frames of the sequence nearest in data space to a random
+        anchor frame (``inference.sweep._similar_window``; as many as the window length drawn
+        as above): a behaviour visited in many short bouts, such as the pose between two
+        others, is scattered in time, so no contiguous window holds it. None (default): 0.5
+        with ``sequence_effects``, 0 (runs only) without: without offsets a sequence's
+        nearest frames are mostly its own version of a behaviour, and births of them split
+        behaviours by sequence (``benchmarks/bench_exercise.py`` measures both).
       birth_sharpness: the data-driven birth proposal is the conjugate posterior given the
         window's statistics multiplied by this weight (> 0). Any weight gives a valid move.
       birth_prior_weight: weight of the prior in the birth proposal mixture (0 < w < 1), which
@@ -206,6 +214,7 @@ class BPHMMConfig:
     feature_mh_below: float = 0.1
     num_birth_proposals: int = 1
     birth_window: int = 200
+    birth_similar_weight: float | None = None
     birth_sharpness: float = 1.0
     birth_prior_weight: float = 0.1
     num_split_merge: int = 2
@@ -233,6 +242,10 @@ class BPHMMConfig:
         if not (isinstance(self.birth_prior_weight, (int, float))
                 and 0.0 < self.birth_prior_weight < 1.0):
             fail("birth_prior_weight", "must be a number in (0, 1)")
+        w = self.birth_similar_weight
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float))
+                              or not 0.0 <= w <= 1.0):
+            fail("birth_similar_weight", "must be None or a number in [0, 1]")
         if not (isinstance(self.anneal_from, (int, float)) and 0.0 < self.anneal_from <= 1.0):
             fail("anneal_from", "must be a number in (0, 1]")
         if not (isinstance(self.feature_mh_below, (int, float))
@@ -284,6 +297,13 @@ class BPHMMConfig:
         if self.num_swaps is not None:
             return self.num_swaps
         return num_sequences if self.sequence_effects is not None else 0
+
+    def birth_similar_probability(self) -> float:
+        """Probability of a birth window of similar frames (``birth_similar_weight``
+        resolved)."""
+        if self.birth_similar_weight is not None:
+            return float(self.birth_similar_weight)
+        return 0.5 if self.sequence_effects is not None else 0.0
 
     def replace(self, **changes) -> BPHMMConfig:
         """A copy with some fields changed (validated again)."""

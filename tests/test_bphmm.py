@@ -21,6 +21,7 @@ from models.bphmm import BPHMMConfig, FeatureMarkovChain, InverseWishart, bphmm_
     ("prior_cov_scale", float("nan")), ("prior_cov_from", "median"), ("moves", ("births", "x")),
     ("birth_prior_weight", 1.0), ("num_split_merge", -1), ("anneal_sweeps", -1),
     ("anneal_from", 0.0), ("anneal_from", 1.5), ("split_merge_max_runs", -1),
+    ("birth_similar_weight", 1.5), ("birth_similar_weight", True),
 ])
 def test_config_rejects_bad_values(field, value):
     # A float where an integer is needed is a TypeError (models/validation.py's rule).
@@ -37,6 +38,10 @@ def test_config_defaults_and_replace():
     assert ar.replace(ar_bias=False).emission_prior(3).loc.shape == (3, 6)
     assert cfg.prior_cov_source == "data" and ar.replace(prior_cov_from="auto").prior_cov_source \
         == "first_differences"
+    # Births fit windows of similar frames half the time with sequence offsets, never without.
+    assert cfg.birth_similar_probability() == 0.0
+    assert cfg.replace(sequence_effects=0.5).birth_similar_probability() == 0.5
+    assert cfg.replace(birth_similar_weight=1.0).birth_similar_probability() == 1.0
     with pytest.raises(ValueError, match="num_features"):
         cfg.replace(num_features=-3)
 

@@ -984,12 +984,13 @@ def test_hyper_move_leaves_collapsed_conditional_invariant(x64, which):
 def bd_problem():
     """N = 2, L = 3, T = 5, D = 1. Sequence 0 uses feature 0 alone, so feature 0 is shared and
     features 1 and 2 are free or unique to sequence 1, whose frame 2 is missing. The emission
-    of feature 0 and the transition weights are held fixed (the move does not change them)."""
+    of feature 0 and the transition weights are held fixed (the move does not change them).
+    Half the birth proposals fit the frames nearest an anchor in data space, half a run."""
     y = np.array([[0.3, -0.5, 0.2, 0.0, 0.4], [0.1, -0.3, 0.0, 1.5, 1.8]])
     mask = np.array([[1, 1, 1, 1, 1], [1, 1, 0, 1, 1]], bool)
     config = fixed_prior_config(num_features=3, prior_kappa=0.5, prior_dof=4.0,
                                 prior_cov_scale=1.0, birth_window=3, birth_sharpness=2.0,
-                                birth_prior_weight=0.2)
+                                birth_prior_weight=0.2, birth_similar_weight=0.5)
     eta = np.ones((2, 3, 3)) + 3.0 * np.eye(3)
     eta[1, 0, 1], eta[1, 2, 0] = 2.0, 0.5
     theta0 = (0.0, 0.5)  # (mean, variance) of feature 0
@@ -1214,6 +1215,32 @@ def test_birth_death_counting_factors(x64):
 
 # ---------------------------------------------------------------------------------------------
 # 4. Constructed cases, in the default float32 as the sampler runs.
+
+
+def test_similar_window_is_the_nearest_usable_frames_of_an_anchor():
+    """Each window lies in sequence 1's usable frames, has a length in [min(10, max_width),
+    max_width], and is a ball in the scaled data space: some frame of it (the anchor) is
+    nearer every frame of the window than every usable frame outside it."""
+    rng = np.random.default_rng(3)
+    num_frames, max_width = 60, 25
+    y = rng.normal(size=(2, num_frames, 2)) * np.array([1.0, 10.0])  # scales differ
+    mask = np.ones((2, num_frames), bool)
+    mask[1, 5:9] = False
+    config = fixed_prior_config(num_features=2, emission="ar")
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y), jnp.asarray(mask))
+    usable = np.asarray(data.usable[1])
+    windows = np.asarray(jax.vmap(lambda k: sw._similar_window(k, 1, data, max_width))(
+        jax.random.split(jax.random.PRNGKey(0), 200)))
+    scaled = y[1] / y[1][usable].std(0)
+    dist = np.sum((scaled[:, None] - scaled[None]) ** 2, -1)
+    sizes = windows.sum(1)
+    assert sizes.min() >= 10 and sizes.max() <= max_width, sizes
+    assert len(set(sizes)) > 5  # the length is drawn
+    for w in windows:
+        assert not np.any(w & ~usable)
+        inside, outside = np.flatnonzero(w), np.flatnonzero(usable & ~w)
+        assert any(dist[a, inside].max() <= dist[a, outside].min() for a in inside)
 
 
 def test_spurious_unique_feature_dies():
