@@ -72,8 +72,9 @@ driver testbed, where they join the chains' behaviours, uses them
 (``experiments/pipeline.py``).
 
 Birth windows of similar frames (``birth_similar_weight``, ``inference.sweep.
-_similar_window``; 2026-12-24, ``--seeds 3``, by ``one_run`` with the same keys; the
-``offsets_contiguous`` row is the first table's ``offsets``, the ``bias`` row its ``bias``)::
+_similar_window``; 2026-12-24: ``offsets`` from ``--seeds 3 --versions no_bias,bias,offsets``,
+whose other rows reproduce the first table's, ``bias_similar`` by ``one_run`` with the same
+keys at seeds 0 and 1; the ``offsets_contiguous`` row is the first table's ``offsets``)::
 
     | offsets_contiguous | 17/21/13 (12/12/12)  | 0.181/0.272/0.088   | 0.180 | 2.54 / 2.46      |
     | offsets            | 14/19/13 (12/12/12)  | 0.118/0.199/0.091   | 0.136 | 4.20 / 2.21      |
