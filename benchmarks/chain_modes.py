@@ -144,17 +144,19 @@ default with sequence offsets; 2026-12-24, the pipeline's two re-splits unless s
     | 1, default             | 0.5     | 4.54 / nan  / 1.73 | 0.113   | 19972, 20061, 20065, 19869 |
     | 0, travel_s=0.1        | 0       | 1.62 / 2.28 / 1.74 | 0.080   | 23149, 23272, 23267, 23259 |
     | 0, travel_s=0.1        | 0.5     | 1.63 / 2.04 / 1.36 | 0.039   | 23149, 23187, 23233, 23216 |
+    | 1, travel_s=0.1        | 0       | 2.25 / 3.74 / 1.29 | 0.038   | 21760, 21808, 21779, 21739 |
+    | 1, travel_s=0.1        | 0.5     | 2.85 / 7.69 / 1.79 | 0.059   | 21752, 21650, 21557, 21677 |
     | 0, travel_s=0.1, no rs | 0       | 1.96 / 3.67 / 1.27 | 0.039   | 23093, 23128, 23303, 23236 |
     | 0, travel_s=0.1, no rs | 0.5     | 2.66 / 2.78 / 1.42 | 0.034   | 23092, 23173, 23102, 23230 |
 
 (nan: the number of large states never varies, within or between the chains; "no rs": no
-re-splits.) With 0.1 s of travel and the pipeline's re-splits, the best chain no longer holds
-driver 3's mirror in the console state: Hamming 0.039 against 0.080, inside issue 10's 0.05
-again. obs_log_lik's R-hat falls in three of the four pairs (2.03 -> 1.34, 2.30 -> 1.73,
-1.74 -> 1.36), and at seed 0 on the default data the four chains end within 26 nats of one
-another (137 before). But the number of transient states differs as much or more between the
-chains (num_active_states), at seed 1 the best chain is lower, and the default profile's
-Hamming is unchanged: no setting reaches R-hat 1.1.
+re-splits.) With 0.1 s of travel and the pipeline's re-splits, at seed 0 the best chain no
+longer holds driver 3's mirror in the console state (Hamming 0.039 against 0.080), but at
+seed 1 the chains end lower and the Hamming rises from 0.038 to 0.059. obs_log_lik's R-hat
+falls in three of the five pairs, and at seed 0 on the default data the four chains end
+within 26 nats of one another (137 before); the number of transient states differs as much
+or more between the chains (num_active_states), and the default profile's Hamming is
+unchanged. On the testbed the windows are a wash; no setting reaches R-hat 1.1.
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]

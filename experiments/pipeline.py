@@ -156,8 +156,9 @@ SCALE_SETTINGS = {
     # state's offsets cover both): Hamming 0.080, against 0.039 without re-splits, whose best
     # chain scored higher (mean collapsed log posterior 23303 against 23272). Those runs fitted
     # births to runs of frames only; with windows of similar frames as well (the default with
-    # offsets since 2026-12-24, BPHMMConfig.birth_similar_weight) that fit makes 0.039, and
-    # the default profile's 0.109 at seed 0 (0.108 before; table in chain_modes.py).
+    # offsets since 2026-12-24, BPHMMConfig.birth_similar_weight) that fit makes 0.039 at
+    # seed 0 but 0.059 at seed 1 (0.038 before), and the default profile's 0.109 at seed 0
+    # (0.108 before; table in chain_modes.py).
     "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
