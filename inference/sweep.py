@@ -564,16 +564,21 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
 # Step 2: reversible-jump births and deaths of unique features
 
 
-def _window(key, i, data, max_width):
-    """A window of sequence i's observed frames: length log-uniform on [min(10, max_width),
-    max_width] (as many short windows, for short behaviours, as long ones), start uniform;
-    chosen independently of the state."""
-    num_seq, num_frames = data.mask.shape
+def _window_length(key, max_width, num_frames):
+    """(a birth window's length, log-uniform on [min(10, hi), hi] (as many short windows, for
+    short behaviours, as long ones), hi = min(max_width, num_frames))."""
     hi = min(max_width, num_frames)
     lo = min(10, hi)
+    u = jax.random.uniform(key)
+    return jnp.clip(jnp.floor(lo * (hi / lo) ** u).astype(jnp.int32), lo, hi), hi
+
+
+def _window(key, i, data, max_width):
+    """A run of sequence i's observed frames: length :func:`_window_length`, start uniform;
+    chosen independently of the state."""
+    num_seq, num_frames = data.mask.shape
     key_len, key_start = jax.random.split(key)
-    u = jax.random.uniform(key_len)
-    width = jnp.clip(jnp.floor(lo * (hi / lo) ** u).astype(jnp.int32), lo, hi)
+    width, _ = _window_length(key_len, max_width, num_frames)
     start = jax.random.randint(key_start, (), 0, num_frames - width + 1)
     t = jnp.arange(num_frames)
     return ((jnp.arange(num_seq) == i)[:, None] & (t >= start)[None] & (t < start + width)[None]
@@ -583,10 +588,10 @@ def _window(key, i, data, max_width):
 def _similar_window(key, i, data, max_width):
     """Sequence i's usable frames nearest to an anchor frame in data space: the anchor
     uniform among them, the distance Euclidean after scaling each dimension by its standard
-    deviation over those frames, as many frames as a length log-uniform on
-    [min(10, max_width), max_width] (at most the usable frames). A behaviour that recurs in
-    short visits (a transition pose, a glance) is scattered in time, so no contiguous window
-    holds it; this one does. It depends on the data alone, not on the state."""
+    deviation over those frames, as many frames as :func:`_window_length` draws (at most the
+    usable frames). A behaviour that recurs in short visits (a transition pose, a glance) is
+    scattered in time, so no contiguous window holds it; this one does. It depends on the data
+    alone, not on the state."""
     y, usable = data.y[i], data.usable[i]
     k_anchor, k_len = jax.random.split(key)
     anchor = jax.random.categorical(k_anchor, jnp.where(usable, 0.0, -jnp.inf))
@@ -596,10 +601,8 @@ def _similar_window(key, i, data, max_width):
     scale = jnp.sqrt(jnp.sum(w * (y - mean) ** 2, 0) / n) + jnp.finfo(y.dtype).eps
     dist = jnp.sum(((y - y[anchor]) / scale) ** 2, -1)
     dist = jnp.where(usable, dist, jnp.inf)
-    hi = min(max_width, y.shape[0])
-    lo = min(10, hi)
-    width = jnp.floor(lo * (hi / lo) ** jax.random.uniform(k_len)).astype(jnp.int32)
-    width = jnp.clip(jnp.minimum(width, n), 1, hi)
+    width, hi = _window_length(k_len, max_width, y.shape[0])
+    width = jnp.minimum(width, n)
     nearest = -lax.top_k(-dist, hi)[0]  # ascending; a full sort costs ~40x more on CPU
     return usable & (dist <= nearest[width - 1])
 
