@@ -20,16 +20,17 @@ $(BENCH_STAMP): $(STAMP)
 .PHONY: install test test-slow reproduce reproduce-paper bench lint
 install: $(STAMP)
 
-# Two worker processes, one test file each at a time (files share their fitted models), so
-# the suite uses both cores of the CI machine; TEST_WORKERS=0 runs it in this process.
+# Two worker processes, so the suite uses both cores of the CI machine; loadgroup keeps the
+# tests that share a module's fitted model on one worker and hands every other test to
+# whichever worker is free (tests/conftest.py); TEST_WORKERS=0 runs it in this process.
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # Long statistical checks (full Geweke / SBC runs, coverage studies at full size).
 test-slow: $(STAMP)
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile -m slow
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup -m slow
 
 reproduce: $(STAMP)
 	$(PY) -m experiments.reproduce

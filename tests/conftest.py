@@ -4,13 +4,15 @@ import os
 import shutil
 import tempfile
 
-# A persistent compilation cache for this test process (each xdist worker has its own, so no
-# two processes write one file at once): many tests fit the same model at the same shapes, and
-# jax recompiles a fresh MCMC object's sweep each time (~25 s each on CI's 2 cores; from the
-# cache ~1 s). Set before jax is imported, so subprocesses that tests start inherit it.
-_JAX_CACHE = tempfile.mkdtemp(prefix="jax-test-cache-")
-atexit.register(shutil.rmtree, _JAX_CACHE, ignore_errors=True)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", _JAX_CACHE)
+# A persistent compilation cache for this test run: many tests fit the same model at the same
+# shapes, and jax recompiles a fresh MCMC object's sweep each time (~25 s each on CI's 2 cores;
+# from the cache ~1 s). Set before jax is imported, so xdist's workers and the subprocesses
+# that tests start inherit it and share it; the process that makes it (pytest's own, or xdist's
+# controller) removes it at exit. Two workers writing one entry at once can leave a partial
+# file, which jax reads as an error, warns about and compiles again.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jax-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # The suite's programs are compiled far more often than they run long (tiny problems), so the
 # tests compile without LLVM's optimisation passes: the default tier took 761 s instead of
@@ -49,3 +51,16 @@ def _release_compiled_code():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup`` (``make test``) the tests that share a module-scoped fixture
+    (a fitted model) stay together on one worker, as with ``loadfile``; every other test goes
+    to whichever worker is free, so no long file of independent tests runs alone at the end."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.items() if info is not None else ()
+        if any(name != "_release_compiled_code" and fixtures[-1].scope != "function"
+               and fixtures[-1].func.__module__.startswith("tests.") for name, fixtures in defs):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))

@@ -609,9 +609,11 @@ def split_merge_inputs(fam, data, z, num_features):
     return f, z, fam.prior(data, 1), stats, hyper
 
 
-# VAR(2) behind `slow` (CI time); the default Geweke test with VAR(2) runs every move.
-@pytest.mark.parametrize("emission", ["gaussian", pytest.param("ar2", marks=pytest.mark.slow),
-                                      "ar_offsets"])
+# Gaussian and VAR(2) behind `slow` (CI time): every family runs the same view code, and the
+# VAR offsets family reads the most of it (lags and sequences); the default Geweke test with
+# VAR(2) runs every move.
+@pytest.mark.parametrize("emission", [pytest.param("gaussian", marks=pytest.mark.slow),
+                                      pytest.param("ar2", marks=pytest.mark.slow), "ar_offsets"])
 def test_compact_view_gives_the_same_split_proposal(x64, emission):
     """On a compact view of the frames (:func:`inference.split_merge._compact_view`: the
     merged frames and the frames before each, VAR lags included), the split proposal's
@@ -682,6 +684,10 @@ def test_compact_view_gives_the_same_split_proposal(x64, emission):
     assert drawn_both >= 4, drawn_both
 
 
+# In the slow tier (CI time): the default tier checks the views' proposals against all frames
+# (test_compact_view_gives_the_same_split_proposal) and the move on views against the exact
+# posterior (test_split_merge_on_compact_views_leaves_posterior_invariant).
+@pytest.mark.slow
 def test_split_merge_on_compact_views_moves_as_on_all_frames(x64):
     """split_merge_once with compact views (a width of 30 of the 40 frames: most tries fit)
     ends every try where it ends on all frames (VAR(2), :func:`compact_problem`, a fourth
@@ -725,9 +731,11 @@ def test_anchor_draws_are_jax_categorical_draws():
     assert np.all(np.asarray(got) == 0)  # the last law: no frame at all
 
 
-# VAR(2) behind `slow` (CI time); the default Geweke test with VAR(2) runs every move.
-@pytest.mark.parametrize("emission", ["gaussian", pytest.param("ar2", marks=pytest.mark.slow),
-                                      "ar_offsets"])
+# Gaussian and VAR(2) behind `slow` (CI time): the default tier keeps the VAR offsets family,
+# whose statistics have the most parts (lags, sequences), with re-splits on; the default
+# Geweke test with VAR(2) runs every move.
+@pytest.mark.parametrize("emission", [pytest.param("gaussian", marks=pytest.mark.slow),
+                                      pytest.param("ar2", marks=pytest.mark.slow), "ar_offsets"])
 def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
     """The move scores both configurations from statistics it carries (the current ones, and
     the other configuration's by adding or moving the allocated part, summed on a compact
@@ -748,21 +756,20 @@ def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
     is_split, accepted = np.asarray(out[3]), np.asarray(out[5])
     assert np.any(accepted & is_split) and np.any(accepted & ~is_split), (is_split, accepted)
     # Several tries in a row hand the sweep the statistics of their last z, and count each
-    # kind of try (re-splits after the split-merge tries, here once; the exact tests check
-    # the statistics that re-splits carry).
-    resplits = 3 if emission == "gaussian" else 0
+    # kind of try (re-splits run after the split-merge tries; the exact tests check the
+    # statistics each re-split carries).
     run = jax.jit(lambda key: sm.split_merge(
-        key, f, z, data, prior1, fam, config.replace(num_split_merge=6, num_resplits=resplits),
+        key, f, z, data, prior1, fam, config.replace(num_split_merge=6, num_resplits=3),
         *hyper, with_stats=True))
     resplit_tries = 0
     for key in jax.random.split(jax.random.PRNGKey(7), 4):
         _, z_run, counts, carried = run(key)
         resplit_tries += int(counts[4])
-        assert counts.shape == (6,) and counts[4] <= resplits and counts[5] <= counts[4], counts
+        assert counts.shape == (6,) and counts[4] <= 3 and counts[5] <= counts[4], counts
         for a, b in zip(jax.tree.leaves(carried),
                         jax.tree.leaves(sm._partner_stats(fam, data, z_run, 5))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-9)
-    assert resplit_tries > 0 or not resplits
+    assert resplit_tries > 0
     prior2 = jax.tree.map(lambda a: jnp.broadcast_to(a[0], (2,) + a.shape[1:]), prior1)
     axis = sm._state_axis(fam)
     for ka, kb in [(0, 1), (1, 3), (2, 4)]:
@@ -773,7 +780,10 @@ def test_split_merge_carries_the_statistics_of_its_state(x64, emission):
         np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
 
 
-@pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
+# VAR(1) on all frames behind `slow` (CI time): the default tier runs the VAR(1) move on
+# compact views, which also takes the all-frames branch (the next test).
+@pytest.mark.parametrize("emission", ["gaussian", pytest.param("ar", marks=pytest.mark.slow),
+                                      "gaussian_offsets"])
 def test_split_merge_leaves_collapsed_posterior_invariant(x64, emission):
     # With offsets the mutation c -> 2c of the reference fails at 200 000 draws with
     # p = 5e-67, so half as many keep the default run's budget.
