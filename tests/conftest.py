@@ -58,6 +58,8 @@ def pytest_collection_modifyitems(config, items):
     """Under ``--dist loadgroup`` (``make test``) the tests that share a module-scoped fixture
     (a fitted model) stay together on one worker, as with ``loadfile``; every other test goes
     to whichever worker is free, so no long file of independent tests runs alone at the end."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
         defs = info.name2fixturedefs.items() if info is not None else ()
