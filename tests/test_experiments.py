@@ -35,6 +35,11 @@ def test_runner_skips_what_is_up_to_date(tmp_path, capsys):
     assert json.loads((tmp_path / "chernoff_73777.json").read_text()) == first
 
 
+def test_runner_keeps_compiled_code_where_the_user_says():
+    assert reproduce.compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/x/jc"}) == "/x/jc"
+    assert reproduce.compilation_cache_dir({}) == str(reproduce.ROOT / ".jax-cache")
+
+
 def test_model_figures(tmp_path):
     from experiments import fig_model
 
