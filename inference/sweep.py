@@ -565,8 +565,8 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
 
 
 def _window_length(key, max_width, num_frames):
-    """(a birth window's length, log-uniform on [min(10, hi), hi] (as many short windows, for
-    short behaviours, as long ones), hi = min(max_width, num_frames))."""
+    """A birth window's length, log-uniform on [min(10, hi), hi] (as many short windows, for
+    short behaviours, as long ones), and hi = min(max_width, num_frames)."""
     hi = min(max_width, num_frames)
     lo = min(10, hi)
     u = jax.random.uniform(key)
