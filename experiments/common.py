@@ -23,7 +23,8 @@ from typing import Any
 
 import numpy as np
 
-FIGURES = Path(__file__).resolve().parent.parent / "figures"
+ROOT = Path(__file__).resolve().parent.parent
+FIGURES = ROOT / "figures"
 SCALES = ("tiny", "default", "paper")
 
 
@@ -121,7 +122,23 @@ def parse_args(description: str, argv=None, extra=None) -> argparse.Namespace:
     parser.add_argument("--out-dir", type=Path, default=FIGURES)
     if extra is not None:
         extra(parser)
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    use_compilation_cache()
+    return args
+
+
+def compilation_cache_dir(environ=os.environ) -> str:
+    """The folder of jax's persistent compilation cache for this run: the user's
+    ``JAX_COMPILATION_CACHE_DIR`` (which jax also reads itself) or ``.jax-cache/``."""
+    return environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".jax-cache")
+
+
+def use_compilation_cache() -> None:
+    """Keep compiled programs between runs of the experiments' command lines (a rerun of the
+    pipeline compiles its sampler again otherwise: 230 s against 165 s with the cache)."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", compilation_cache_dir())
 
 
 def use_agg_backend() -> None:

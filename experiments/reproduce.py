@@ -19,14 +19,11 @@ import argparse
 import hashlib
 import importlib
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-from experiments.common import FIGURES, use_agg_backend, write_json
-
-ROOT = Path(__file__).resolve().parent.parent
+from experiments.common import FIGURES, ROOT, use_agg_backend, use_compilation_cache, write_json
 
 # In dependency-free order, cheapest first, so a partial run already yields figures.
 EXPERIMENTS = (
@@ -73,12 +70,6 @@ def up_to_date(module, out_dir: Path, manifest: dict, stamp: str) -> bool:
     return outputs_exist and manifest.get(module.__name__) == stamp
 
 
-def compilation_cache_dir(environ=os.environ) -> str:
-    """The folder of jax's persistent compilation cache for this run: the user's
-    ``JAX_COMPILATION_CACHE_DIR`` (which jax also reads itself) or ``.jax-cache/``."""
-    return environ.get("JAX_COMPILATION_CACHE_DIR") or str(ROOT / ".jax-cache")
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--paper-scale", action="store_true", help="run at the paper's sizes")
@@ -90,9 +81,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     scale = args.scale or ("paper" if args.paper_scale else "default")
     use_agg_backend()
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", compilation_cache_dir())
+    use_compilation_cache()
 
     selected = args.only or EXPERIMENTS
     out_dir = args.out_dir

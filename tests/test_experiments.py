@@ -3,6 +3,7 @@
 import importlib
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -35,9 +36,19 @@ def test_runner_skips_what_is_up_to_date(tmp_path, capsys):
     assert json.loads((tmp_path / "chernoff_73777.json").read_text()) == first
 
 
-def test_runner_keeps_compiled_code_where_the_user_says():
-    assert reproduce.compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/x/jc"}) == "/x/jc"
-    assert reproduce.compilation_cache_dir({}) == str(reproduce.ROOT / ".jax-cache")
+def test_runner_keeps_compiled_code_where_the_user_says(monkeypatch, tmp_path):
+    from experiments import common
+
+    assert common.compilation_cache_dir({"JAX_COMPILATION_CACHE_DIR": "/x/jc"}) == "/x/jc"
+    assert common.compilation_cache_dir({}) == str(common.ROOT / ".jax-cache")
+    # Every experiment's command line (they all parse through common.parse_args) uses it too.
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path))
+    try:
+        common.parse_args("an experiment", ["--scale", "tiny"])
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
 
 
 def test_model_figures(tmp_path):
