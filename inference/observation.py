@@ -133,13 +133,15 @@ def _ml_decode_ar(y, lags, coef, covs, bias):
     return jnp.where(finite, decoded, MISSING)
 
 
-def _fast_key(key):
-    """A counter-based `rbg` key derived deterministically from any user key.
+def _draw_key(key):
+    """A `threefry2x32` key derived deterministically from any user key, whatever its impl.
 
-    XLA's RngBitGenerator makes bits several times faster than threefry on CPU; the Monte Carlo
-    draws are the whole cost of `observation_matrix`.
+    On this jax (0.10) and a 2-core CPU threefry makes the bits of a chunk of draws faster than
+    XLA's RngBitGenerator (`rbg`, used here before): the whole Gaussian observation matrix at
+    10^6 draws x 6 states x 9 dims took 107 ms against 166 ms, interleaved in one process
+    (`benchmarks/bench_observation.py` times it against NumPy).
     """
-    return jax.random.wrap_key_data(jax.random.bits(key, (4,), jnp.uint32), impl="rbg")
+    return jax.random.wrap_key_data(jax.random.bits(key, (2,), jnp.uint32), impl="threefry2x32")
 
 
 # Taylor coefficients of sin x / x and cos x in x^2, enough for |x| <= pi/4: the first term left
@@ -320,7 +322,7 @@ def _gaussian_counts(key, means, covs, num_samples, chunk_size):
         z = _box_muller_normal(key_c, (chunk_size, dim), means.dtype)
         return _decode_draws(z, gain, shift, half_logdet)
 
-    return _chunk_counts(means.shape[0], labels_chunk, _fast_key(key), num_samples, chunk_size)
+    return _chunk_counts(means.shape[0], labels_chunk, _draw_key(key), num_samples, chunk_size)
 
 
 @partial(jax.jit, static_argnames=("bias", "num_samples", "chunk_size"))
@@ -509,7 +511,7 @@ def observation_matrix(
     """Monte Carlo confusion matrix of the ML rule for Gaussian emissions.
 
     Args:
-      key: PRNG key (any impl); an `rbg` key derived from it drives the draws, chunk c
+      key: PRNG key (any impl); a threefry key derived from it drives the draws, chunk c
         using `fold_in(.., c)`.
       means: `[K, D]` state means.  covs: `[K, D, D]` SPD covariances.
       num_samples: draws *per true state* (the paper uses 10**6).
