@@ -311,9 +311,9 @@ def _gaussian_counts(key, means, covs, num_samples, chunk_size):
     Common random numbers: the same standard normals z drive every true state's draws
     y_i = mu_i + L_i z. Each row is still an exact estimate from `num_samples` i.i.d. draws, so
     per-entry and Bonferroni (simultaneous) intervals keep their coverage; only the rows become
-    correlated with one another. Drawing normals is the dominant cost, so this is K times
-    cheaper than independent draws per row. Sampling and decoding are fused per chunk
-    (`_decode_draws`).
+    correlated with one another. Drawing normals is a large part of the cost, and this draws K
+    times fewer than independent draws per row would. Sampling and decoding are fused per
+    chunk (`_decode_draws`).
     """
     _, dim = means.shape
     gain, shift, half_logdet = _pair_whitening(means, covs)
@@ -331,7 +331,7 @@ def _ar_counts(key, lag_pool, pool_sizes, coef, covs, bias, num_samples, chunk_s
 
     As in `_gaussian_counts`, every true state's draws share the standard normals z (common
     random numbers, Box-Muller from threefry bits): each row stays an exact i.i.d. estimate,
-    and the draws cost K times less. Measured at 10^6 draws x 6 states x 9 dims, VAR(1) with
+    and the normals cost K times less. Measured at 10^6 draws x 6 states x 9 dims, VAR(1) with
     an intercept, on a 2-core CPU: 0.82 s against 2.5 s with K independent `jax.random.normal`
     draws per chunk.
     """
