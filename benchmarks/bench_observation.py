@@ -7,8 +7,10 @@ with one thread, and the faster counts (`blas_settings`). A second, textbook bas
 `multivariate_normal` draws and scipy's `logpdf` per state (one run: it is slow). JAX runs
 `inference.observation.observation_matrix` (jit, sampling and decoding fused per chunk). Target
 (issue 13): 10x faster than the tuned NumPy baseline in the same run, and under 1 s on a 2-core
-CPU. Prints seconds and the ratios, and writes them to `benchmarks/results/bench_observation.json`
-for the README's table (`benchmarks/readme_table.py`).
+CPU. A second row times `inference.observation.observation_matrix_ar` (VAR(1) with an intercept,
+lag windows drawn from a pool of 500 per state) against the same tuned NumPy recipe for VAR
+(no target). Prints seconds and the ratios, and writes them to
+`benchmarks/results/bench_observation.json` for the README's table (`benchmarks/readme_table.py`).
 
     python -m benchmarks.bench_observation [--num-samples 1000000] [--repeats 3] [--quick]
 """
@@ -23,7 +25,8 @@ import jax
 import numpy as np
 
 from benchmarks import common
-from inference.observation import observation_matrix
+from inference.observation import observation_matrix, observation_matrix_ar
+from models.emissions import ARParams
 
 TARGET_RATIO = 10.0
 
@@ -52,6 +55,44 @@ def numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
             y = means[i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
             white = (y @ stacked - offset).reshape(m, num_states, dim)
             score = -0.5 * np.einsum("mkd,mkd->mk", white, white) - half_logdet
+            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
+            done += m
+    return counts / num_samples
+
+
+def make_ar_params(seed=1, num_states=6, dim=9, pool_size=500):
+    """VAR(1) with intercepts: coef `[K, D, D + 1]` (`A_k`, then `b_k`), innovation covariances
+    `[K, D, D]` and a pool of lag windows `[K, M, 1, D]` around each state's intercept."""
+    means, covs = make_params(seed, num_states, dim)
+    rng = np.random.default_rng(seed)
+    a = 0.5 * np.eye(dim) + 0.05 * rng.normal(size=(num_states, dim, dim))
+    coef = np.concatenate([a, means[:, :, None]], axis=2).astype(np.float32)
+    lags = rng.normal(size=(num_states, pool_size, 1, dim)) + means[:, None, None, :]
+    return coef, covs, lags.astype(np.float32)
+
+
+def numpy_observation_matrix_ar(rng, coef, covs, lags, num_samples, chunk_size=50_000):
+    """The tuned NumPy recipe for VAR(1): draw a lag window and a noise, predict under every
+    state in one matmul, whiten each state's residual through its inverse Cholesky factor,
+    argmax, bincount."""
+    num_states, dim, cols = coef.shape
+    chol = np.linalg.cholesky(covs)
+    inv_chol = np.linalg.inv(chol)  # [K, D, D]
+    half_logdet = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+    stacked = coef.transpose(2, 0, 1).reshape(cols, num_states * dim)  # x -> all A_k x + b_k
+    counts = np.zeros((num_states, num_states), dtype=np.int64)
+    for i in range(num_states):
+        done = 0
+        while done < num_samples:
+            m = min(chunk_size, num_samples - done)
+            x = lags[i][rng.integers(0, lags.shape[1], m), 0]
+            pred = (np.concatenate([x, np.ones((m, 1), x.dtype)], axis=1) @ stacked).reshape(
+                m, num_states, dim)
+            y = pred[:, i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
+            score = np.empty((m, num_states), np.float32)
+            for k in range(num_states):
+                white = (y - pred[:, k]) @ inv_chol[k].T
+                score[:, k] = -0.5 * np.einsum("md,md->m", white, white) - half_logdet[k]
             counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
             done += m
     return counts / num_samples
@@ -123,6 +164,28 @@ def main(argv=None):
             t0 = time.perf_counter()
             textbook = textbook_numpy_observation_matrix(rng, means, covs, n)
             textbook_times[name] = time.perf_counter() - t0
+    coef, ar_covs, lags = make_ar_params()
+    ar_params = ARParams(coef=coef, cov=ar_covs)
+    ar = observation_matrix_ar(jax.random.PRNGKey(0), lags, ar_params, n, bias=True)
+    ar.probs.block_until_ready()
+    ar_times = []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        ar = observation_matrix_ar(jax.random.PRNGKey(r + 1), lags, ar_params, n, bias=True)
+        ar.probs.block_until_ready()
+        ar_times.append(time.perf_counter() - t0)
+    np_ar_times = {}
+    for name, limit in blas_settings():
+        with limit():
+            np_ar_times[name] = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                ar_ref = numpy_observation_matrix_ar(rng, coef, ar_covs, lags, n)
+                np_ar_times[name].append(time.perf_counter() - t0)
+    np_ar_setting = min(np_ar_times, key=lambda name: min(np_ar_times[name]))
+    jax_ar_s, np_ar_s = min(ar_times), min(np_ar_times[np_ar_setting])
+    ar_diff = np.abs(np.asarray(ar.probs) - ar_ref).max()
+
     np_setting = min(np_times, key=lambda name: min(np_times[name]))
     textbook_setting = min(textbook_times, key=textbook_times.get)
     textbook_s = textbook_times[textbook_setting]
@@ -142,6 +205,9 @@ def main(argv=None):
     print(f"  ratio textbook / jax             {textbook_s / jax_s:8.2f}x")
     print(f"  max |P_numpy - P_textbook| = {np.abs(ref - textbook).max():.2e}")
     print(f"  max |P_jax - P_numpy| = {diff:.2e} (max MC stderr {float(res.stderr.max()):.2e})")
+    print(f"VAR(1) with intercept: jax best of {args.repeats} {jax_ar_s:.3f} s; numpy "
+          f"({np_ar_setting}) {np_ar_s:.3f} s; ratio {np_ar_s / jax_ar_s:.2f}x; max |P_jax - "
+          f"P_numpy| = {ar_diff:.2e} (max MC stderr {float(ar.stderr.max()):.2e})")
 
     label = "10^6" if n == 10**6 else str(n)
     rows = [common.row(
@@ -153,12 +219,20 @@ def main(argv=None):
          common.baseline(f"textbook NumPy/SciPy (`logpdf` per state, 1 run; {textbook_setting})",
                          textbook_s, "s", jax_s)],
         target=f">= {TARGET_RATIO:.0f}x faster than the tuned NumPy baseline",
-        met=np_s / jax_s >= TARGET_RATIO)]
+        met=np_s / jax_s >= TARGET_RATIO),
+        common.row(
+            f"observation matrix, VAR(1) with intercept, {label} samples x 6 states, D = 9, "
+            f"best of {args.repeats} (`benchmarks/bench_observation.py`)",
+            [common.measure("", jax_ar_s, "s")],
+            [common.baseline(f"tuned NumPy (one matmul for the predictions; {np_ar_setting})",
+                             np_ar_s, "s", jax_ar_s)])]
     raw = {"num_samples": n, "repeats": args.repeats, "jax_seconds": jax_times,
            "jax_first_call_seconds": compile_s, "numpy_seconds": np_times,
            "textbook_seconds": textbook_times, "max_abs_diff_jax_numpy": float(diff),
            "max_abs_diff_numpy_textbook": float(np.abs(ref - textbook).max()),
-           "max_mc_stderr": float(res.stderr.max())}
+           "max_mc_stderr": float(res.stderr.max()), "ar_jax_seconds": ar_times,
+           "ar_numpy_seconds": np_ar_times, "ar_max_abs_diff_jax_numpy": float(ar_diff),
+           "ar_max_mc_stderr": float(ar.stderr.max())}
     common.write_result("bench_observation", rows, quick=args.quick, raw=raw,
                         cmd=common.command("benchmarks.bench_observation", argv),
                         out_dir=args.results_dir)
