@@ -12,6 +12,7 @@ Memory: the state sequences are stored as int8 (int16 when L > 127): N*T bytes p
 
 from __future__ import annotations
 
+import gc
 import os
 import pickle
 import tempfile
@@ -715,6 +716,41 @@ def _collect(mcmc):
     return samples, stats
 
 
+def _memory_maps() -> tuple[int, int] | None:
+    """(memory maps this process holds, the kernel's limit vm.max_map_count), or None where
+    /proc does not say (not Linux)."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            limit = int(f.read())
+        with open("/proc/self/maps", "rb") as f:
+            used = sum(1 for _ in f)
+    except (OSError, ValueError):
+        return None
+    return used, limit
+
+
+# Release when over this share of the limit: one fit's compilations then still fit in the rest.
+_MAP_SHARE = 1 / 3
+
+
+def _release_compiled_code_near_map_limit() -> bool:
+    """Drop jax's compiled executables when this process holds over a third of the kernel's
+    memory maps; return whether it did.
+
+    Every XLA:CPU executable keeps memory mappings of its own, and jax's caches keep every
+    executable alive. So a few fits in one process (a notebook, a loop over seeds or configs;
+    numpyro compiles the sweep once per sequential chain) pass Linux's vm.max_map_count (65530
+    by default), and the next compilation aborts the process inside LLVM ("Unable to allocate
+    section memory"). Dropped executables compile again when next called (from jax's
+    persistent cache where it is set)."""
+    usage = _memory_maps()
+    if usage is None or usage[0] <= _MAP_SHARE * usage[1]:
+        return False
+    jax.clear_caches()
+    gc.collect()
+    return True
+
+
 def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None,
               config: BPHMMConfig, num_warmup: int, num_samples: int,
               num_chains: int = 1, *, chain_method: str = "sequential",
@@ -724,6 +760,10 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
               shard_sequences: bool = False,
               point_from: str = "best_chain") -> BPHMMResult | None:
     """Fit the BP-(AR-)HMM by Gibbs sampling under ``numpyro.infer.MCMC``.
+
+    Before it compiles, it drops jax's compiled executables if this process holds over a third
+    of Linux's memory-map limit (:func:`_release_compiled_code_near_map_limit`), so that a
+    loop of fits in one process does not abort inside LLVM.
 
     Args:
       key: PRNG key.
@@ -766,6 +806,7 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
     _check_point_from(point_from)  # before the run, not after it
+    _release_compiled_code_near_map_limit()
     y, mask = sw.validate_data(y, mask, config)
     num_warmup = check_int("num_warmup", num_warmup, 0)
     num_samples = check_int("num_samples", num_samples, 1)

@@ -249,6 +249,30 @@ def test_bad_run_sizes():
         fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY.replace(anneal_sweeps=3), 2, 1)
 
 
+def test_a_fit_releases_compiled_code_near_the_memory_map_limit(monkeypatch):
+    """Over a third of vm.max_map_count, fit_bphmm drops jax's executables before it compiles
+    (otherwise a few fits in one process abort inside LLVM); below it nothing is dropped."""
+    from inference import gibbs
+
+    cleared = []
+    monkeypatch.setattr(jax, "clear_caches", lambda: cleared.append(True))
+    monkeypatch.setattr(gibbs, "_memory_maps", lambda: (22_000, 65_530))
+    assert gibbs._release_compiled_code_near_map_limit() and cleared == [True]
+    monkeypatch.setattr(gibbs, "_memory_maps", lambda: (21_000, 65_530))
+    assert not gibbs._release_compiled_code_near_map_limit() and cleared == [True]
+    monkeypatch.setattr(gibbs, "_memory_maps", lambda: None)  # not Linux
+    assert not gibbs._release_compiled_code_near_map_limit()
+    # fit_bphmm checks before anything compiles (here it then stops at its bad num_samples).
+    monkeypatch.setattr(gibbs, "_memory_maps", lambda: (60_000, 65_530))
+    y, mask = tiny_data()
+    with pytest.raises(ValueError, match="num_samples"):
+        fit_bphmm(jax.random.PRNGKey(0), y, mask, TINY, 1, 0)
+    assert cleared == [True, True]
+    monkeypatch.undo()
+    usage = gibbs._memory_maps()  # this process (None off Linux)
+    assert usage is None or 0 < usage[0] < usage[1]
+
+
 @pytest.mark.slow  # ~35 s; annealing is off by default, its target is checked exactly in
 # tests/test_moves_exact.py (brute force and quadrature) in the default tier
 def test_annealed_warmup_tempers_then_returns_to_the_posterior():
