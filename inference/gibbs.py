@@ -735,14 +735,15 @@ _MAP_SHARE = 1 / 3
 
 def _release_compiled_code_near_map_limit() -> bool:
     """Drop jax's compiled executables when this process holds over a third of the kernel's
-    memory maps; return whether it did.
+    limit on memory maps; return whether it did.
 
     Every XLA:CPU executable keeps memory mappings of its own, and jax's caches keep every
     executable alive. So a few fits in one process (a notebook, a loop over seeds or configs;
     numpyro compiles the sweep once per sequential chain) pass Linux's vm.max_map_count (65530
     by default), and the next compilation aborts the process inside LLVM ("Unable to allocate
     section memory"). Dropped executables compile again when next called (from jax's
-    persistent cache where it is set)."""
+    persistent cache where it is set). A single fit whose own compilations pass the limit
+    still aborts (a VAR fit with 4 sequential chains holds about 16,600 maps, measured)."""
     usage = _memory_maps()
     if usage is None or usage[0] <= _MAP_SHARE * usage[1]:
         return False
