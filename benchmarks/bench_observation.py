@@ -39,6 +39,19 @@ def make_params(seed=0, num_states=6, dim=9):
     return means.astype(np.float32), covs.astype(np.float32)
 
 
+def _decode_counts(num_states, num_samples, chunk_size, scores):
+    """Frequencies `[K, K]` of the decoded state `argmax_k scores(i, m)[:, k]` over
+    `num_samples` draws from each true state i, `m` draws (at most `chunk_size`) at a time."""
+    counts = np.zeros((num_states, num_states), dtype=np.int64)
+    for i in range(num_states):
+        done = 0
+        while done < num_samples:
+            m = min(chunk_size, num_samples - done)
+            counts[i] += np.bincount(scores(i, m).argmax(axis=1), minlength=num_states)
+            done += m
+    return counts / num_samples
+
+
 def numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
     """Plain NumPy baseline: sample, whiten against every state, argmax, bincount."""
     num_states, dim = means.shape
@@ -47,17 +60,13 @@ def numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
     stacked = inv_chol.transpose(2, 0, 1).reshape(dim, num_states * dim)  # y -> all W_k y
     offset = np.einsum("kab,kb->ka", inv_chol, means).reshape(num_states * dim)
     half_logdet = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
-    counts = np.zeros((num_states, num_states), dtype=np.int64)
-    for i in range(num_states):
-        done = 0
-        while done < num_samples:
-            m = min(chunk_size, num_samples - done)
-            y = means[i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
-            white = (y @ stacked - offset).reshape(m, num_states, dim)
-            score = -0.5 * np.einsum("mkd,mkd->mk", white, white) - half_logdet
-            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
-            done += m
-    return counts / num_samples
+
+    def scores(i, m):
+        y = means[i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
+        white = (y @ stacked - offset).reshape(m, num_states, dim)
+        return -0.5 * np.einsum("mkd,mkd->mk", white, white) - half_logdet
+
+    return _decode_counts(num_states, num_samples, chunk_size, scores)
 
 
 def make_ar_params(seed=1, num_states=6, dim=9, pool_size=500):
@@ -80,22 +89,19 @@ def numpy_observation_matrix_ar(rng, coef, covs, lags, num_samples, chunk_size=5
     inv_chol = np.linalg.inv(chol)  # [K, D, D]
     half_logdet = np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
     stacked = coef.transpose(2, 0, 1).reshape(cols, num_states * dim)  # x -> all A_k x + b_k
-    counts = np.zeros((num_states, num_states), dtype=np.int64)
-    for i in range(num_states):
-        done = 0
-        while done < num_samples:
-            m = min(chunk_size, num_samples - done)
-            x = lags[i][rng.integers(0, lags.shape[1], m), 0]
-            pred = (np.concatenate([x, np.ones((m, 1), x.dtype)], axis=1) @ stacked).reshape(
-                m, num_states, dim)
-            y = pred[:, i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
-            score = np.empty((m, num_states), np.float32)
-            for k in range(num_states):
-                white = (y - pred[:, k]) @ inv_chol[k].T
-                score[:, k] = -0.5 * np.einsum("md,md->m", white, white) - half_logdet[k]
-            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
-            done += m
-    return counts / num_samples
+
+    def scores(i, m):
+        x = lags[i][rng.integers(0, lags.shape[1], m), 0]
+        pred = (np.concatenate([x, np.ones((m, 1), x.dtype)], axis=1) @ stacked).reshape(
+            m, num_states, dim)
+        y = pred[:, i] + rng.standard_normal((m, dim), dtype=np.float32) @ chol[i].T
+        score = np.empty((m, num_states), np.float32)
+        for k in range(num_states):
+            white = (y - pred[:, k]) @ inv_chol[k].T
+            score[:, k] = -0.5 * np.einsum("md,md->m", white, white) - half_logdet[k]
+        return score
+
+    return _decode_counts(num_states, num_samples, chunk_size, scores)
 
 
 def textbook_numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=50_000):
@@ -104,16 +110,22 @@ def textbook_numpy_observation_matrix(rng, means, covs, num_samples, chunk_size=
 
     num_states = means.shape[0]
     dists = [multivariate_normal(means[k], covs[k]) for k in range(num_states)]
-    counts = np.zeros((num_states, num_states), dtype=np.int64)
-    for i in range(num_states):
-        done = 0
-        while done < num_samples:
-            m = min(chunk_size, num_samples - done)
-            y = rng.multivariate_normal(means[i], covs[i], size=m)
-            score = np.stack([d.logpdf(y) for d in dists], axis=1)
-            counts[i] += np.bincount(score.argmax(axis=1), minlength=num_states)
-            done += m
-    return counts / num_samples
+
+    def scores(i, m):
+        y = rng.multivariate_normal(means[i], covs[i], size=m)
+        return np.stack([d.logpdf(y) for d in dists], axis=1)
+
+    return _decode_counts(num_states, num_samples, chunk_size, scores)
+
+
+def timed_runs(run, repeats):
+    """(the last result, wall seconds of each call) of `run(r)` for r = 0 .. repeats - 1."""
+    out, times = None, []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        out = run(r)
+        times.append(time.perf_counter() - t0)
+    return out, times
 
 
 def blas_settings():
@@ -141,47 +153,35 @@ def main(argv=None):
     means, covs = make_params()
     n = args.num_samples
 
-    t0 = time.perf_counter()
-    res = observation_matrix(jax.random.PRNGKey(0), means, covs, n)
-    res.probs.block_until_ready()
-    compile_s = time.perf_counter() - t0
-    jax_times = []
-    for r in range(args.repeats):
-        t0 = time.perf_counter()
-        res = observation_matrix(jax.random.PRNGKey(r + 1), means, covs, n)
-        res.probs.block_until_ready()
-        jax_times.append(time.perf_counter() - t0)
+    def jax_gaussian(r):
+        return jax.block_until_ready(observation_matrix(jax.random.PRNGKey(r), means, covs, n))
+
+    _, (compile_s,) = timed_runs(jax_gaussian, 1)
+    res, jax_times = timed_runs(lambda r: jax_gaussian(r + 1), args.repeats)
 
     rng = np.random.default_rng(0)
     np_times, textbook_times = {}, {}
     for name, limit in blas_settings():
         with limit():
-            np_times[name] = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                ref = numpy_observation_matrix(rng, means, covs, n)
-                np_times[name].append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            textbook = textbook_numpy_observation_matrix(rng, means, covs, n)
-            textbook_times[name] = time.perf_counter() - t0
+            ref, np_times[name] = timed_runs(
+                lambda _: numpy_observation_matrix(rng, means, covs, n), args.repeats)
+            textbook, (textbook_times[name],) = timed_runs(
+                lambda _: textbook_numpy_observation_matrix(rng, means, covs, n), 1)
+
     coef, ar_covs, lags = make_ar_params()
     ar_params = ARParams(coef=coef, cov=ar_covs)
-    ar = observation_matrix_ar(jax.random.PRNGKey(0), lags, ar_params, n, bias=True)
-    ar.probs.block_until_ready()
-    ar_times = []
-    for r in range(args.repeats):
-        t0 = time.perf_counter()
-        ar = observation_matrix_ar(jax.random.PRNGKey(r + 1), lags, ar_params, n, bias=True)
-        ar.probs.block_until_ready()
-        ar_times.append(time.perf_counter() - t0)
+
+    def jax_ar(r):
+        return jax.block_until_ready(
+            observation_matrix_ar(jax.random.PRNGKey(r), lags, ar_params, n, bias=True))
+
+    jax_ar(0)  # compile
+    ar, ar_times = timed_runs(lambda r: jax_ar(r + 1), args.repeats)
     np_ar_times = {}
     for name, limit in blas_settings():
         with limit():
-            np_ar_times[name] = []
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                ar_ref = numpy_observation_matrix_ar(rng, coef, ar_covs, lags, n)
-                np_ar_times[name].append(time.perf_counter() - t0)
+            ar_ref, np_ar_times[name] = timed_runs(
+                lambda _: numpy_observation_matrix_ar(rng, coef, ar_covs, lags, n), args.repeats)
     np_ar_setting = min(np_ar_times, key=lambda name: min(np_ar_times[name]))
     jax_ar_s, np_ar_s = min(ar_times), min(np_ar_times[np_ar_setting])
     ar_diff = np.abs(np.asarray(ar.probs) - ar_ref).max()
