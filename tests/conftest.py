@@ -15,15 +15,19 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # The suite's programs are compiled far more often than they run long (tiny problems), so the
-# tests compile without LLVM's optimisation passes: the default tier took 761 s instead of
-# 1030 s on 2 cores (total test time 1380 s against 1865 s), a few long-running tests a few
-# percent longer. XLA:CPU does not reassociate floating point at either level (no fast-math):
-# 12 whole sweeps and 12 split-merge runs in four configurations hash the same at both, so
-# the tests check the numbers users get; `make reproduce` and the benchmarks compile at the
-# default level. A level already in XLA_FLAGS wins.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + " --xla_backend_optimization_level=0").strip()
+# tests compile without LLVM's optimisation passes (the default tier took 761 s instead of
+# 1030 s on 2 cores) and with XLA:CPU's older loop emitters instead of its MLIR fusion emitters
+# (TINY's sweep loop compiled in 13.5 s instead of 17.6-19.5 s, 2026-12-24). Neither
+# reassociates floating point (no fast-math), yet the numbers are not bit for bit the default
+# compilation's: 12 whole sweeps of TINY, Gaussian and VAR(1) with resampled offsets, draw the
+# same features and states at every setting, and their continuous draws differ in float32's
+# last bits (at most 4e-5 absolute, in the unnormalised transition weights; 5e-7 elsewhere).
+# `make reproduce` and the benchmarks compile at the default settings. A flag already in
+# XLA_FLAGS wins.
+for flag, value in (("xla_backend_optimization_level", "0"),
+                    ("xla_cpu_use_fusion_emitters", "false")):
+    if flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{flag}={value}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
