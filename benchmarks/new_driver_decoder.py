@@ -8,9 +8,11 @@ BP-HMM, so only the decoder's construction is compared) in three ways, and measu
 * ``new driver``: ``experiments.pipeline.new_driver_gaussians`` (means averaged over the
   demonstrations, within-demonstration covariance plus one shared between-driver covariance),
   what the pipeline uses with sequence offsets;
-* ``adapted``: the new-driver covariances with the means of the session log's own driver,
-  estimated from the annotated calibration epochs (their last 12 frames). Not used by the
-  pipeline: a probe of what adapting the decoder to the driver would give.
+* ``adapted``: ``new driver`` moved to the session log's own driver by the first half of its
+  annotated epochs (``experiments.pipeline.driver_adapted_gaussians``: each mean from the
+  frames of the epochs that hold its behaviour, each covariance theirs shrunk towards the
+  learned one), what the pipeline's counting decoder does
+  since 2026-12-24 (``session_stage``; the second half bounds its errors).
 
 For each: the diagonal of the confusion matrix on population frames (a fresh driver per frame,
 ``experiments.pipeline.measured_confusion``, the truth's E) and the epoch decoding accuracy on
@@ -22,14 +24,30 @@ order)::
     | decoder    | true E diagonal (min)                       | epoch accuracy (log) |
     | pooled     | 0.871 0.189 0.140 0.845 0.358 0.724 (0.140) | 0.6098               |
     | new driver | 0.902 0.804 0.714 0.995 0.675 0.956 (0.675) | 0.8856               |
-    | adapted    | 0.295 0.902 0.939 0.991 0.791 0.903 (0.295) | 0.9768               |
+    | adapted    | 0.010 0.172 0.517 0.988 0.996 0.999 (0.010) | 0.9774               |
 
-The adapted decoder is tuned to the log's driver, so its confusion on population frames is not
-its measure; on that driver's epochs it makes 2.3% errors against 11.4%. With the pipeline's
-learned segmentation the new-driver decoder gives 0.9323 epoch accuracy and a true-E minimum
-of 0.542 (``figures/pipeline.json``).
+(``adapted`` measured again on 2026-12-24 with ``driver_adapted_gaussians``; before, the means
+alone came from the last 12 frames of every annotated epoch: 0.9768.) The adapted decoder is tuned
+to the log's driver, so its confusion on population frames is not its measure; on that
+driver's epochs it makes 2.3% errors against 11.4%. That is why only the counting decoder
+adapts, and the robot's observation function E stays the new driver's.
+
+Six more sessions (``--sessions 6``, new drivers, epochs after the adapting half; 2026-12-24)::
+
+    | session | epoch error, new driver (worst behaviour) | adapted (worst)         |
+    | 0       | 0.024 (turn_left 0.16)                     | 0.024 (turn_left 0.13)  |
+    | 1       | 0.049 (console 0.91)                       | 0.019 (turn_right 0.07) |
+    | 2       | 0.040 (turn_right 0.25)                    | 0.022 (turn_right 0.11) |
+    | 3       | 0.126 (console 1.00)                       | 0.004 (mirror 0.01)     |
+    | 4       | 0.019 (turn_left 0.10)                     | 0.017 (turn_left 0.11)  |
+    | 5       | 0.013 (turn_right 0.06)                    | 0.004 (mirror 0.01)     |
+
+(With the means alone moved: 0.024, 0.018, 0.023, 0.005, 0.015, 0.005.) With the pipeline's
+learned states instead of the true segmentation's, and with the coverage study's model, the
+means alone were not enough (``driver_adapted_gaussians``' docstring).
 
 Usage: PYTHONPATH=. python benchmarks/new_driver_decoder.py [--seed 0] [--scale default]
+       [--sessions 6]
 """
 
 from __future__ import annotations
@@ -45,12 +63,14 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scale", default="default")
     parser.add_argument("--truth-samples", type=int, default=100_000)
+    parser.add_argument("--sessions", type=int, default=0,
+                        help="also decode this many more sessions (new drivers), new-driver "
+                             "against adapted decoder, per-behaviour errors")
     args = parser.parse_args(argv)
 
     from experiments import pipeline
     from inference.segmentation import decode_epochs
     from models import driving
-    from models.emissions import GaussianParams
     from models.recordings import standardise
 
     config = driving.TestbedConfig()
@@ -71,11 +91,9 @@ def main(argv=None):
 
     pooled = pipeline.state_gaussians(y, demos.mask, demos.behaviour, range(nb))
     new = pipeline.new_driver_gaussians(y, demos.mask, demos.behaviour, range(nb))
-    last = 12  # frames at each annotated epoch's end: the pose held (travel is over)
-    settled = frames[:m, -last:][log.mask[:m, -last:]]
-    labels = np.repeat(log.behaviour[:m, None], last, 1)[log.mask[:m, -last:]]
-    adapted = GaussianParams(np.stack([settled[labels == b].mean(0) for b in range(nb)]),
-                             new.cov)
+    half = m // 2  # as session_stage's default adapt_share
+    adapted = pipeline.driver_adapted_gaussians(frames[:half], log.mask[:half],
+                                                log.behaviour[:half], new, np.arange(nb))
     print(f"seed {args.seed}, scale {args.scale}; behaviours {driving.BEHAVIOURS}")
     print("| decoder | true E diagonal (min) | epoch accuracy (log) |")
     for name, params in (("pooled", pooled), ("new driver", new), ("adapted", adapted)):
@@ -84,6 +102,23 @@ def main(argv=None):
         diag = np.diag(C)
         print(f"| {name} | {' '.join(f'{v:.3f}' for v in diag)} ({diag.min():.3f}) | "
               f"{epoch_accuracy(params):.4f} |")
+    if args.sessions:
+        print("| session | epoch error, new driver (worst behaviour) | adapted (worst) |")
+    for i, key in enumerate(jax.random.split(jax.random.PRNGKey(1000 + args.seed),
+                                             args.sessions)):
+        other = driving.interaction_log(key, config, m + s["num_epochs"])
+        x, b = standardiser.transform(other.frames), other.behaviour
+        mine = pipeline.driver_adapted_gaussians(x[:half], other.mask[:half], b[:half], new,
+                                                 np.arange(nb))
+        cells = []
+        for params in (new, mine):
+            d = decode_epochs(x, other.mask, params, rule=pipeline.EPOCH_RULE)[half:]
+            ok, bb = d >= 0, b[half:]
+            per = [np.mean(d[ok & (bb == j)] != j) for j in range(nb)]
+            worst = int(np.argmax(per))
+            cells.append(f"{np.mean(d[ok] != bb[ok]):.3f} ({driving.BEHAVIOURS[worst]} "
+                         f"{per[worst]:.2f})")
+        print(f"| {i} | {cells[0]} | {cells[1]} |")
 
 
 if __name__ == "__main__":

@@ -26,9 +26,10 @@ Stages (`STAGES`, also drawn as the `framework` figure):
    lanes and front vehicle are observed exactly (paper Sec. IV-B), so S = O = behaviours x
    lanes x front;
 5. transitions: one session (`models.driving.interaction_log`) whose first
-   `calibration_epochs` epochs are annotated (calibration) and the rest is the log, decoded
-   with the learned model (each epoch's behaviour = the label of the learned state maximising
-   the epoch's summed frame log-likelihood) and counted per action;
+   `calibration_epochs` epochs are annotated and the rest is the log, decoded with the learned
+   Gaussians moved to the session's driver by the first half of the annotated epochs
+   (`driver_adapted_gaussians`; the second half bounds the decoder's errors), each epoch's
+   behaviour the label of the state held at its end, and counted per action;
 6. PAC report (`inference.pac`): the epsilon the counts certify at confidence delta (the
    paper's Theorem 2 inverted, and the simulation-lemma form), and the samples still missing;
 7. planning on the learned model (point-based solver, observe-first convention);
@@ -190,7 +191,8 @@ PLAN_SEARCH = {"max_beliefs": 512, "search_rounds": 8}
 CERTIFICATE_ASSUMPTIONS = (
     "A1: the true states form a controlled Markov chain; actions depend on the past only",
     "A2: given the states, decoding errors at different epochs are independent, at most as "
-    "likely as in calibration; missing frames do not depend on the states",
+    "likely as in calibration; missing frames do not depend on the states; the decoder is "
+    "fixed (adapted to the driver) by annotated epochs before those that bound its errors",
     "A3: the robot's observation depends only on the state entered, with the calibration "
     "frames' law",
     "A4: the labels (learned state -> behaviour) are fixed before the log",
@@ -536,25 +538,78 @@ def truth_in_set(C, num_samples: int, lower, upper) -> bool:
     return bool(np.all((lower - 1e-12 <= hi) & (lo <= upper + 1e-12)))
 
 
+def driver_adapted_gaussians(frames, mask, behaviour, params, labels, *,
+                             min_frames: int = 50, prior_frames: float = 100.0):
+    """The learned states' Gaussians moved to one driver, from that driver's annotated epochs.
+
+    For each state, the driver's observed frames in the epochs that hold its behaviour (the
+    epoch and the one before it show it, so no frame is travel between poses) give its mean,
+    and its covariance is theirs shrunk towards the learned one, as an inverse-Wishart
+    posterior mean would: (n S + prior_frames Sigma) / (n + prior_frames), S their covariance
+    about that mean. A state with fewer than `min_frames` such frames keeps its Gaussian.
+
+    The learned Gaussians are a new driver's (offsets integrated out: population means, wider
+    covariances), and a driver far from the recorded ones has poses in another behaviour's
+    region. Moving the means alone is not enough: a state whose learned covariance is wide
+    then takes a narrow neighbour's frames. Measured 2026-12-24 (`benchmarks/driver_adaptation.py`;
+    epoch errors after the annotated epochs, decoded with rule "end"):
+
+    - the pipeline's fit (seed 0), eight sessions of 4000 epochs, 1000 adapting: in all 4265
+      errors as learned (0.017-0.660 a session), 466 with the means moved, 404 with both
+      (0.005-0.022 a session);
+    - the coverage study's fixed model, sixteen sessions of 1000 epochs, 500 adapting: 1011,
+      1152 and 279, the means alone worse in nine sessions, both never more than 2 errors
+      worse than none.
+
+    frames `[E, F, D]` in the model's units, mask `[E, F]`, behaviour `[E]` (the annotation),
+    labels: the behaviour of each state of `params`.
+    """
+    from models.emissions import GaussianParams
+
+    frames, mask, behaviour = np.asarray(frames), np.asarray(mask), np.asarray(behaviour)
+    hold = np.r_[False, behaviour[1:] == behaviour[:-1]]
+    mean = np.array(params.mean, dtype=np.float64, copy=True)
+    cov = np.array(params.cov, dtype=np.float64, copy=True)
+    for k, b in enumerate(np.asarray(labels)):
+        epochs = hold & (behaviour == b)
+        x = frames[epochs][mask[epochs]].astype(np.float64)
+        n = len(x)
+        if n >= min_frames:
+            mean[k] = x.mean(axis=0)
+            scatter = (x - mean[k]).T @ (x - mean[k])
+            cov[k] = (scatter + prior_frames * cov[k]) / (n + prior_frames)
+    dtype = np.asarray(params.mean).dtype
+    return GaussianParams(mean.astype(dtype), cov.astype(dtype))
+
+
 def session_stage(log, standardiser, params, labels, num_behaviours: int, annotated: int,
                   num_lanes: int, num_env: int, num_actions: int, budget: dict, *,
-                  known=None) -> dict:
+                  known=None, adapt_share: float = 0.5) -> dict:
     """A session's decoded log, the decoder's error bounds and the transition set.
 
-    The epochs are decoded as one recording (`decode_epochs(rule="end")`: the pose held at each
-    epoch's end, since travel between poses can fill most of a switch epoch). The first
-    `annotated` epochs carry their true behaviour and bound the decoder's error rate
-    (`inference.certificate.decoder_error_bound`); the remaining epochs are the log.
+    The first `annotated` epochs carry their true behaviour. The first `adapt_share` of them
+    adapt the decoder to the session's driver (:func:`driver_adapted_gaussians`; 0: the learned
+    Gaussians as they are), the rest bound the adapted decoder's error rate
+    (`inference.certificate.decoder_error_bound`), so the decoder is fixed before the epochs
+    that bound it; the remaining epochs are the log. The epochs are decoded as one recording
+    (`decode_epochs(rule="end")`: the pose held at each epoch's end, since travel between poses
+    can fill most of a switch epoch).
     """
     from inference import certificate, pac
     from inference.observation import MISSING
     from inference.segmentation import decode_epochs
 
-    decoded = to_labels(decode_epochs(standardiser.transform(log.frames), log.mask, params,
-                                      rule=EPOCH_RULE), labels)
+    if not 0.0 <= adapt_share < 1.0:
+        raise ValueError(f"adapt_share must be in [0, 1), got {adapt_share}")
+    frames = standardiser.transform(log.frames)
+    adapt = int(adapt_share * annotated)
+    if adapt > 0:
+        params = driver_adapted_gaussians(frames[:adapt], log.mask[:adapt],
+                                          log.behaviour[:adapt], params, labels)
+    decoded = to_labels(decode_epochs(frames, log.mask, params, rule=EPOCH_RULE), labels)
     decodable = decoded != MISSING  # epochs with no observed frame are not counted
     states = pac.product_index(np.maximum(decoded, 0), log.lane, log.front, num_lanes, num_env)
-    cal = slice(0, annotated)
+    cal = slice(adapt, annotated)
     cal_ok = decodable[cal]
     p_bar, p_label = certificate.decoder_error_bound(
         log.behaviour[cal][cal_ok], decoded[cal][cal_ok], num_behaviours, budget["decoder"])
@@ -564,7 +619,7 @@ def session_stage(log, standardiser, params, labels, num_behaviours: int, annota
         delta_contamination=budget["contamination"], known=known)
     return {"decoded": decoded, "decodable": decodable, "states": states, "p_bar": p_bar,
             "p_label": p_label, "counts": counts, "T_set": T_set,
-            "contamination": contamination,
+            "contamination": contamination, "adapted_epochs": adapt,
             "calibration_errors": int(np.sum(decoded[cal][cal_ok]
                                              != log.behaviour[cal][cal_ok]))}
 
@@ -741,6 +796,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "certificate": {**sound, "decoder_error_upper": p_bar,
                         "decoder_error_upper_per_behaviour": p_label,
                         "decoder_errors_in_calibration": session["calibration_errors"],
+                        "decoder_adapted_on_epochs": session["adapted_epochs"],
                         "contamination_max": int(contamination.max(initial=0)),
                         "contamination_per_group": contamination},
         "naive_certificate": naive,

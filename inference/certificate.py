@@ -36,7 +36,9 @@ coverage on the testbed, where they hold only approximately):
   the past of the log, never from decodes of the future.
 - (A2) Given the true state sequence and the actions, the counting decoder errs at different
   epochs independently, with probability at most that of its label in calibration; which
-  epochs are counted (missing frames) does not depend on the states.
+  epochs are counted (missing frames) does not depend on the states. The decoder is fixed
+  before the calibration and log epochs: one adapted to the session's driver is adapted on
+  other annotated epochs (`experiments.pipeline.driver_adapted_gaussians`).
 - (A3) The robot's observation at an epoch depends only on the state entered, with the law
   that the calibration frames of that label sample (the POMDP's E).
 - (A4) The labels (learned state -> behaviour) are the designer's and fixed before the log.

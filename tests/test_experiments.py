@@ -81,6 +81,45 @@ def test_labels_file_round_trip_and_errors(tmp_path):
         pipeline.load_labels(path, [0], behaviours)
 
 
+def test_driver_adapted_means_come_from_held_annotated_frames_only():
+    """Each state's mean is the driver's mean frame over the epochs that hold its behaviour
+    (not the epoch a switch enters, nor a missing frame) and its covariance theirs shrunk
+    towards the learned one; too few frames keep the learned Gaussian; and the adapted decoder
+    gets right the epochs the learned one gets wrong."""
+    from inference.segmentation import decode_epochs
+    from models.emissions import GaussianParams
+
+    rng = np.random.default_rng(0)
+    learned = GaussianParams(np.array([[0.0, 0.0], [2.0, 0.0], [9.0, 9.0]]),
+                             np.stack([np.eye(2) * 0.25] * 3))
+    labels = np.array([1, 0, 2])  # state k carries behaviour labels[k]
+    behaviour = np.array([0, 0, 0, 1, 1, 1, 0, 0, 2])  # epochs of 5 frames
+    driver = {0: np.array([0.3, 0.4]), 1: np.array([-1.5, -0.5]), 2: np.array([9.0, 9.0])}
+    frames = np.stack([driver[b] + 0.05 * rng.standard_normal((5, 2)) for b in behaviour])
+    frames[3] = 50.0  # the switch into behaviour 1: travel, not its pose
+    mask = np.ones((len(behaviour), 5), bool)
+    mask[4, :2] = False
+    frames[4, :2] = np.nan  # missing frames are NaN; the mask leaves them out
+    got = pipeline.driver_adapted_gaussians(frames, mask, behaviour, learned, labels,
+                                            min_frames=3)
+    hold0 = frames[[1, 2, 7]].reshape(-1, 2)  # behaviour 0 held in epochs 1, 2 and 7
+    hold1 = np.concatenate([frames[4, 2:], frames[5]])
+    np.testing.assert_allclose(got.mean[1], hold0.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(got.mean[0], hold1.mean(0), rtol=1e-12)
+    np.testing.assert_array_equal(got.mean[2], learned.mean[2])  # its one epoch enters it
+    np.testing.assert_array_equal(got.cov[2], learned.cov[2])
+    for k, x in ((1, hold0), (0, hold1)):  # covariance shrunk towards the learned one
+        n, centred = len(x), x - x.mean(0)
+        np.testing.assert_allclose(got.cov[k], (centred.T @ centred + 100.0 * learned.cov[k])
+                                   / (n + 100.0), rtol=1e-12)
+    # The learned means decode this driver's behaviour-0 pose as state 0 (behaviour 1).
+    held = [1, 2, 5, 7]
+    before = labels[decode_epochs(frames, mask, learned, rule="sum")][held]
+    after = labels[decode_epochs(frames, mask, got, rule="sum")][held]
+    np.testing.assert_array_equal(before, [1, 1, 1, 1])
+    np.testing.assert_array_equal(after, behaviour[held])
+
+
 @pytest.fixture(scope="module")
 def tiny_pipeline(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
@@ -130,6 +169,9 @@ def test_pipeline_certificate_states_its_level_and_holds_when_its_sets_do(tiny_p
     assert sum(cert["budget"].values()) == pytest.approx(1 - report["delta"])
     assert cert["planner_gap"] >= 0
     assert 0 <= cert["decoder_error_upper"] <= 1
+    # Half the annotated epochs adapt the decoder; the errors are counted on the other half.
+    assert cert["decoder_adapted_on_epochs"] == report["calibration_epochs"] // 2
+    assert cert["decoder_errors_in_calibration"] <= report["calibration_epochs"] // 2
     assert "certificate_premises_hold" not in report
     checks = report["truth_checks"]
     if checks["T_inside_set"] and checks["E_inside_set"]:
