@@ -11,8 +11,8 @@ BP-HMM, so only the decoder's construction is compared) in three ways, and measu
 * ``adapted``: ``new driver`` moved to the session log's own driver by the first half of its
   annotated epochs (``experiments.pipeline.driver_adapted_gaussians``: each mean from the
   frames of the epochs that hold its behaviour, each covariance theirs shrunk towards the
-  learned one), what the pipeline's counting decoder does
-  since 2026-12-24 (``session_stage``; the second half bounds its errors).
+  learned one), what the pipeline's counting decoder does since 2026-12-24
+  (``session_stage``; the second half bounds its errors).
 
 For each: the diagonal of the confusion matrix on population frames (a fresh driver per frame,
 ``experiments.pipeline.measured_confusion``, the truth's E) and the epoch decoding accuracy on
@@ -26,11 +26,11 @@ order)::
     | new driver | 0.902 0.804 0.714 0.995 0.675 0.956 (0.675) | 0.8856               |
     | adapted    | 0.010 0.172 0.517 0.988 0.996 0.999 (0.010) | 0.9774               |
 
-(``adapted`` measured again on 2026-12-24 with ``driver_adapted_gaussians``; before, the means
-alone came from the last 12 frames of every annotated epoch: 0.9768.) The adapted decoder is tuned
-to the log's driver, so its confusion on population frames is not its measure; on that
-driver's epochs it makes 2.3% errors against 11.4%. That is why only the counting decoder
-adapts, and the robot's observation function E stays the new driver's.
+(``adapted`` measured again on 2026-12-24 with ``driver_adapted_gaussians``; before, the
+means alone came from the last 12 frames of every annotated epoch: 0.9768.) The adapted
+decoder is tuned to the log's driver, so its confusion on population frames is not its
+measure; on that driver's epochs it makes 2.3% errors against 11.4%. That is why only the
+counting decoder adapts, and the robot's observation function E stays the new driver's.
 
 Six more sessions (``--sessions 6``, new drivers, epochs after the adapting half; 2026-12-24)::
 

@@ -1,8 +1,9 @@
 """Coverage of the certificate: does it hold at the confidence it states? (issue 11, item 3)
 
 Everything after segmentation is repeated on fresh data: an interaction session with a new
-driver (its first `calibration_epochs` epochs annotated, which bound the decoder's error rate;
-the rest is the log), labelled calibration frames, decoding,
+driver (its first `calibration_epochs` epochs annotated: the first half adapt the counting
+decoder to the driver, the second half bound its error rate, as in the pipeline's
+`session_stage`; the rest is the log), labelled calibration frames, decoding,
 counting, the sound certificate (`inference.certificate`), planning on the learned model, and
 the naive certificate that takes decoded states as true states as a negative control. The
 emission model is fixed so that a repetition is cheap: one Gaussian per behaviour fitted to
