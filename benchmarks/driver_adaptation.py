@@ -37,7 +37,9 @@ import argparse
 import jax
 import numpy as np
 
-VARIANTS = {"none": None, "mean": 0.0, "both": 100.0, "both_1000": 1000.0}
+# name -> None (the learned Gaussians) or (prior_frames, whether the covariances adapt too)
+VARIANTS = {"none": None, "mean": (100.0, False), "both": (100.0, True),
+            "both_1000": (1000.0, True)}
 
 
 def main(argv=None):
@@ -86,12 +88,13 @@ def main(argv=None):
         log = driving.interaction_log(key, config, annotated + num_log)
         x, b = standardiser.transform(log.frames), log.behaviour
         row = []
-        for name, prior in VARIANTS.items():
+        for name, variant in VARIANTS.items():
             p = params
-            if prior is not None:
+            if variant is not None:
+                prior, covariances = variant
                 p = pipeline.driver_adapted_gaussians(x[:half], log.mask[:half], b[:half],
                                                       params, labels, prior_frames=prior)
-                if prior == 0.0:  # the means alone: the learned covariances
+                if not covariances:
                     p = p._replace(cov=params.cov)
             d = pipeline.to_labels(decode_epochs(x, log.mask, p, rule=pipeline.EPOCH_RULE),
                                    labels)[annotated:]

@@ -120,6 +120,44 @@ def test_driver_adapted_means_come_from_held_annotated_frames_only():
     np.testing.assert_array_equal(after, behaviour[held])
 
 
+def test_session_stage_bounds_the_decoder_on_the_epochs_it_did_not_adapt_on():
+    """The first adapt_share of the annotated epochs adapt the decoder; its errors are counted
+    on the rest of them only, with the adapted decoder; adapt_share 0 decodes with the learned
+    Gaussians and counts every annotated epoch; a share outside [0, 1) is refused by name."""
+    from experiments import certificate_coverage
+    from inference import certificate
+    from inference.segmentation import decode_epochs
+    from models import driving
+
+    config = driving.TestbedConfig()
+    standardiser, learned = certificate_coverage.fixed_model(jax.random.PRNGKey(0), config, 500)
+    nb, annotated = len(driving.BEHAVIOURS), 300
+    labels = np.arange(nb)
+    log = driving.interaction_log(jax.random.PRNGKey(4), config, annotated + 200)
+    frames, b = standardiser.transform(log.frames), log.behaviour
+    budget = certificate.split_budget(0.05)
+
+    def stage(share):
+        return pipeline.session_stage(log, standardiser, learned, labels, nb, annotated,
+                                      config.num_lanes, 2, len(driving.ACTIONS), budget,
+                                      adapt_share=share)
+
+    adapted = pipeline.driver_adapted_gaussians(frames[:150], log.mask[:150], b[:150], learned,
+                                                labels)
+    assert np.any(decode_epochs(frames, log.mask, adapted, rule=pipeline.EPOCH_RULE)
+                  != decode_epochs(frames, log.mask, learned, rule=pipeline.EPOCH_RULE))
+    for share, params, start in ((0.5, adapted, 150), (0.0, learned, 0)):
+        got = stage(share)
+        want = decode_epochs(frames, log.mask, params, rule=pipeline.EPOCH_RULE)
+        np.testing.assert_array_equal(got["decoded"], want)
+        ok = want[start:annotated] >= 0
+        assert got["adapted_epochs"] == start
+        assert got["calibration_errors"] == np.sum(want[start:annotated][ok]
+                                                   != b[start:annotated][ok])
+    with pytest.raises(ValueError, match="adapt_share"):
+        stage(1.0)
+
+
 @pytest.fixture(scope="module")
 def tiny_pipeline(tmp_path_factory):
     out = tmp_path_factory.mktemp("pipeline")
@@ -169,9 +207,8 @@ def test_pipeline_certificate_states_its_level_and_holds_when_its_sets_do(tiny_p
     assert sum(cert["budget"].values()) == pytest.approx(1 - report["delta"])
     assert cert["planner_gap"] >= 0
     assert 0 <= cert["decoder_error_upper"] <= 1
-    # Half the annotated epochs adapt the decoder; the errors are counted on the other half.
+    # Half the annotated epochs adapt the decoder (test_session_stage_bounds_... checks how).
     assert cert["decoder_adapted_on_epochs"] == report["calibration_epochs"] // 2
-    assert cert["decoder_errors_in_calibration"] <= report["calibration_epochs"] // 2
     assert "certificate_premises_hold" not in report
     checks = report["truth_checks"]
     if checks["T_inside_set"] and checks["E_inside_set"]:
