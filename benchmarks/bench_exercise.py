@@ -129,13 +129,25 @@ so a merge whose reverse needs one half in some sequence was never accepted. Wei
 by the collapsed predictive (the table above) took the driver testbed's reverse splits from
 log q -29000 to about -1 (``benchmarks/bphmm_blocks.py`` docstring).
 
+Four birth / death proposals per sequence a sweep (``num_birth_proposals=4``; ``--seeds 3
+--versions bias_births4,offsets_births4``, 2026-12-24, the ``bias`` and ``offsets`` rows the
+birth-window table's, same seeds and keys)::
+
+    | bias            | 19/22/16 (12/12/12)  | 0.254/0.291/0.164   | 0.236 | 8.48 / 1.82      |
+    | bias_births4    | 23/25/17 (12/12/12)  | 0.369/0.356/0.183   | 0.303 | 5.68 / 1.87      |
+    | offsets         | 14/19/13 (12/12/12)  | 0.118/0.199/0.091   | 0.136 | 4.20 / 2.21      |
+    | offsets_births4 | 16/17/15 (12/12/12)  | 0.173/0.166/0.101   | 0.146 | 4.39 / 1.98      |
+
+More births keep more states: the default stays at one a sequence (on the driver testbed at
+0.1 s of travel they raised the chains, ``benchmarks/chain_modes.py``).
+
 Each run has a process of its own (spawned; as in ``bench_bphmm --mode mixing``), sharing a
 persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.
 
 Usage: python -m benchmarks.bench_exercise [--seeds 3] [--warmup 300] [--samples 200]
        [--chains 2] [--features 30] [--versions no_bias,bias,offsets] [--quick]
        (versions: no_bias, bias, offsets, offsets_contiguous, bias_similar, bias_runs,
-       offsets_runs, bias_resplits, offsets_resplits)
+       offsets_runs, bias_resplits, offsets_resplits, bias_births4, offsets_births4)
 """
 
 from __future__ import annotations
@@ -166,6 +178,10 @@ VERSIONS = {
     "bias_resplits": {"num_resplits": 2},
     "offsets_resplits": {"ar_bias": True, "sequence_effects": 1.0,
                          "resample_sequence_effects": True, "num_resplits": 2},
+    # Four birth / death proposals per sequence a sweep (BPHMMConfig.num_birth_proposals: 1).
+    "bias_births4": {"num_birth_proposals": 4},
+    "offsets_births4": {"ar_bias": True, "sequence_effects": 1.0,
+                        "resample_sequence_effects": True, "num_birth_proposals": 4},
 }
 MIN_SHARE = 0.01
 

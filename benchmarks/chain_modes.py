@@ -158,6 +158,45 @@ within 26 nats of one another (137 before); the number of transient states diffe
 or more between the chains (num_active_states), and the default profile's Hamming is
 unchanged. On the testbed the windows are a wash; no setting reaches R-hat 1.1.
 
+More tries a sweep, and births anchored where the state explains the data worst
+(2026-12-24, 0.1 s of travel, "0.4 s" the default data; R-hat of num_active_states /
+num_large_states / obs_log_lik; "more": ``--set num_split_merge=8 --set num_resplits=8 --set
+num_birth_proposals=4``, four times the pipeline's tries of each move)::
+
+    | seed, data    | change         | R-hat              | Hamming | chains' log posterior      |
+    | 0             | none           | 1.63 / 2.04 / 1.36 | 0.039   | 23149, 23187, 23233, 23216 |
+    | 0             | births x4      | 2.11 / 3.75 / 1.59 | 0.039   | 23263, 23202, 23258, 23279 |
+    | 0             | more           | 16.0 / 1.08 / 1.22 | 0.039   | 23295, 23284, 23295, 23249 |
+    | 0             | targeted       | 2.38 / 1.57 / 1.73 | 0.039   | 23149, 23202, 23199, 23295 |
+    | 0             | more, targeted | 8.12 / 2.58 / 1.68 | 0.037   | 23295, 22603, 23298, 23286 |
+    | 0             | 4x the warmup  | 3.60 / 3.38 / 1.18 | 0.039   | 23276, 23286, 23274, 23243 |
+    | 1             | none           | 2.85 / 7.69 / 1.79 | 0.059   | 21752, 21650, 21557, 21677 |
+    | 1             | re-splits x4   | 2.51 / 2.24 / 1.18 | 0.042   | 21827, 21768, 21791, 21818 |
+    | 1             | split-merge x4 | 2.02 / 1.36 / 2.20 | 0.048   | 21668, 21761, 21782, 21640 |
+    | 1             | births x4      | 1.99 / 1.10 / 1.32 | 0.042   | 21817, 21820, 21759, 21781 |
+    | 1             | more           | 2.12 / 3.00 / 1.58 | 0.038   | 21819, 21813, 21819, 21765 |
+    | 0, 0.4 s      | more           | 2.97 / 1.72 / 1.63 | 0.109   | 21170, 21196, 21146, 20999 |
+    | 0, 0.4 s      | births x4      | 2.11 / 3.99 / 2.48 | 0.108   | 21130, 21096, 20801, 21024 |
+    | 1, 0.4 s      | births x4      | 4.72 / 2.09 / 2.17 | 0.108   | 20077, 20097, 19938, 20116 |
+
+(The default data's rows without the change are in the table above: seed 0 3.55 / 2.99 / 1.34,
+0.109, 21174, 21169, 21171, 21195; seed 1 4.54 / nan / 1.73, 0.113, 19972, 20061, 20065, 19869.
+"targeted": ``birth_targeted_weight=0.5``, a patch not kept: the anchor of a birth's window of
+similar frames drawn half the time from the 5% of the sequence's frames that its active
+features explain worst, the anchor's probability under both states in the ratio; the exact
+birth/death test passed with it and failed without that factor.) Every extra try raises the
+chains at 0.1 s of travel, and at seed 1 each brings the Hamming from 0.059 to 0.038-0.048; at
+the default 0.4 s "more" does not, and four births a sequence are mixed (seed 1: Hamming 0.113
+-> 0.108; seed 0: one chain ends 220-330 nats below the other three); and on the exercise
+routines four births a sequence add states (``benchmarks/bench_exercise.py``). No setting gives
+R-hat <= 1.1 on the state counts: with "more" at seed 0 the six behaviours' states hold the
+same blocks in every chain (to a few blocks a sequence), the chains' mean collapsed log
+posteriors lie within 46 nats, and three chains end with 10 states and one with 11, the counts
+barely moving within a chain (R-hat 16); the small states hold 3 to 44 travel blocks, some of
+one or two sequences only. "targeted" did not help at the pipeline's tries, and with "more" one
+chain ended 690 nats below the others (driver 3's straight in a state of its own, the shared
+straight state holding that driver's turn_left blocks).
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
 (--set: any BPHMMConfig field of the fit; --testbed: any TestbedConfig field of the data)
