@@ -184,18 +184,19 @@ num_birth_proposals=4``, four times the pipeline's tries of each move)::
 "targeted": ``birth_targeted_weight=0.5``, a patch not kept: the anchor of a birth's window of
 similar frames drawn half the time from the 5% of the sequence's frames that its active
 features explain worst, the anchor's probability under both states in the ratio; the exact
-birth/death test passed with it and failed without that factor.) Every extra try raises the
-chains at 0.1 s of travel, and at seed 1 each brings the Hamming from 0.059 to 0.038-0.048; at
-the default 0.4 s "more" does not, and four births a sequence are mixed (seed 1: Hamming 0.113
--> 0.108; seed 0: one chain ends 220-330 nats below the other three); and on the exercise
-routines four births a sequence add states (``benchmarks/bench_exercise.py``). No setting gives
-R-hat <= 1.1 on the state counts: with "more" at seed 0 the six behaviours' states hold the
-same blocks in every chain (to a few blocks a sequence), the chains' mean collapsed log
-posteriors lie within 46 nats, and three chains end with 10 states and one with 11, the counts
-barely moving within a chain (R-hat 16); the small states hold 3 to 44 travel blocks, some of
-one or two sequences only. "targeted" did not help at the pipeline's tries, and with "more" one
-chain ended 690 nats below the others (driver 3's straight in a state of its own, the shared
-straight state holding that driver's turn_left blocks).
+birth/death test passed with it and, with one-frame windows, failed without that factor.) Every
+extra try raises the chains' mean log posterior at 0.1 s of travel, and at seed 1 each brings
+the Hamming from 0.059 to 0.038-0.048; at the default 0.4 s "more" does not, and four births a
+sequence are mixed (seed 1: Hamming 0.113 -> 0.108; seed 0: one chain ends 220-330 nats below
+the other three); and on the exercise routines four births a sequence add states
+(``benchmarks/bench_exercise.py``). No setting gives R-hat <= 1.1 on the state counts: with
+"more" at seed 0 the six behaviours' states hold the same blocks in every chain (to a few
+blocks a sequence), the chains' mean collapsed log posteriors lie within 46 nats, and three
+chains end with 10 states and one with 11, the counts barely moving within a chain (R-hat 16);
+the small states hold 3 to 44 travel blocks, some of one or two sequences only. "targeted" did
+not help at the pipeline's tries, and with "more" one chain ended 690 nats below the others
+(driver 3's straight in a state of its own, the shared straight state holding that driver's
+turn_left blocks).
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
