@@ -175,6 +175,8 @@ num_birth_proposals=4``, four times the pipeline's tries of each move)::
     | 1             | split-merge x4 | 2.02 / 1.36 / 2.20 | 0.048   | 21668, 21761, 21782, 21640 |
     | 1             | births x4      | 1.99 / 1.10 / 1.32 | 0.042   | 21817, 21820, 21759, 21781 |
     | 1             | more           | 2.12 / 3.00 / 1.58 | 0.038   | 21819, 21813, 21819, 21765 |
+    | 2             | none           | 1.37 / 1.57 / 1.11 | 0.049   | 24689, 24667, 24710, 24598 |
+    | 2             | more           | 1.24 / 2.28 / 1.33 | 0.052   | 24585, 24654, 24682, 24639 |
     | 0, 0.4 s      | more           | 2.97 / 1.72 / 1.63 | 0.109   | 21170, 21196, 21146, 20999 |
     | 0, 0.4 s      | births x4      | 2.11 / 3.99 / 2.48 | 0.108   | 21130, 21096, 20801, 21024 |
     | 1, 0.4 s      | births x4      | 4.72 / 2.09 / 2.17 | 0.108   | 20077, 20097, 19938, 20116 |
@@ -184,11 +186,12 @@ num_birth_proposals=4``, four times the pipeline's tries of each move)::
 "targeted": ``birth_targeted_weight=0.5``, a patch not kept: the anchor of a birth's window of
 similar frames drawn half the time from the 5% of the sequence's frames that its active
 features explain worst, the anchor's probability under both states in the ratio; the exact
-birth/death test passed with it and, with one-frame windows, failed without that factor.) Every
-extra try raises the chains' mean log posterior at 0.1 s of travel, and at seed 1 each brings
-the Hamming from 0.059 to 0.038-0.048; at the default 0.4 s "more" does not, and four births a
-sequence are mixed (seed 1: Hamming 0.113 -> 0.108; seed 0: one chain ends 220-330 nats below
-the other three); and on the exercise routines four births a sequence add states
+birth/death test passed with it and, with one-frame windows, failed without that factor.) At
+0.1 s of travel every extra try raises the chains' mean log posterior at seeds 0 and 1, and at
+seed 1 each brings the Hamming from 0.059 to 0.038-0.048; at seed 2 "more" lowers it (by 26
+nats) and the Hamming goes from 0.049 to 0.052; at the default 0.4 s "more" does not, and four
+births a sequence are mixed (seed 1: Hamming 0.113 -> 0.108; seed 0: one chain ends 220-330
+nats below the other three); and on the exercise routines four births a sequence add states
 (``benchmarks/bench_exercise.py``). No setting gives R-hat <= 1.1 on the state counts: with
 "more" at seed 0 the six behaviours' states hold the same blocks in every chain (to a few
 blocks a sequence), the chains' mean collapsed log posteriors lie within 46 nats, and three
