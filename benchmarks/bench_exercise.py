@@ -139,7 +139,8 @@ birth-window table's, same seeds and keys)::
     | offsets_births4 | 16/17/15 (12/12/12)  | 0.173/0.166/0.101   | 0.146 | 4.39 / 1.98      |
 
 More births keep more states in five of the six runs: the default stays at one a sequence (on
-the driver testbed at 0.1 s of travel they raised the chains, ``benchmarks/chain_modes.py``).
+the driver testbed at 0.1 s of travel they raised the chains at seeds 0 and 1,
+``benchmarks/chain_modes.py``).
 
 Each run has a process of its own (spawned; as in ``bench_bphmm --mode mixing``), sharing a
 persistent compilation cache. Writes ``benchmarks/results/bench_exercise.json``.

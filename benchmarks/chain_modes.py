@@ -189,17 +189,17 @@ features explain worst, the anchor's probability under both states in the ratio;
 birth/death test passed with it and, with one-frame windows, failed without that factor.) At
 0.1 s of travel every extra try raises the chains' mean log posterior at seeds 0 and 1, and at
 seed 1 each brings the Hamming from 0.059 to 0.038-0.048; at seed 2 "more" lowers it (by 26
-nats) and the Hamming goes from 0.049 to 0.052; at the default 0.4 s "more" does not, and four
-births a sequence are mixed (seed 1: Hamming 0.113 -> 0.108; seed 0: one chain ends 220-330
-nats below the other three); and on the exercise routines four births a sequence add states
-(``benchmarks/bench_exercise.py``). No setting gives R-hat <= 1.1 on the state counts: with
-"more" at seed 0 the six behaviours' states hold the same blocks in every chain (to a few
-blocks a sequence), the chains' mean collapsed log posteriors lie within 46 nats, and three
-chains end with 10 states and one with 11, the counts barely moving within a chain (R-hat 16);
-the small states hold 3 to 44 travel blocks, some of one or two sequences only. "targeted" did
-not help at the pipeline's tries, and with "more" one chain ended 690 nats below the others
-(driver 3's straight in a state of its own, the shared straight state holding that driver's
-turn_left blocks).
+nats) and the Hamming goes from 0.049 to 0.052. At the default 0.4 s "more" leaves the Hamming
+at 0.109 and one chain lower (seed 0), and four births a sequence are mixed (seed 1: Hamming
+0.113 -> 0.108; seed 0: one chain ends 220-330 nats below the other three). On the exercise
+routines four births a sequence add states (``benchmarks/bench_exercise.py``). No setting gives
+R-hat <= 1.1 on the state counts: with "more" at seed 0 the six behaviours' states hold the
+same blocks in every chain (to a few blocks a sequence), the chains' mean collapsed log
+posteriors lie within 46 nats, and three chains end with 10 states and one with 11, the counts
+barely moving within a chain (R-hat 16); the small states hold 3 to 44 travel blocks, some of
+one or two sequences only. "targeted" did not help at the pipeline's tries, and with "more" one
+chain ended 690 nats below the others (driver 3's straight in a state of its own, the shared
+straight state holding that driver's turn_left blocks).
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
 [--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
