@@ -58,8 +58,8 @@ def main(argv=None):
         s = certificate_coverage.SCALES["default"]
         standardiser, params = certificate_coverage.fixed_model(jax.random.PRNGKey(args.seed),
                                                                 config, s["model_frames"])
-        labels, annotated, num_log = np.arange(len(driving.BEHAVIOURS)), \
-            s["calibration_epochs"], 1000
+        labels = np.arange(len(driving.BEHAVIOURS))
+        annotated, num_log = s["calibration_epochs"], 1000
         keys = list(jax.random.split(jax.random.PRNGKey(7 + args.seed), 16))
     else:
         s = pipeline.scale_settings("default")
@@ -71,12 +71,8 @@ def main(argv=None):
         y = np.where(demos.mask[..., None], y, 0.0)
         fit, bp_config, seg, num_ids, _, persistent = pipeline.fit_states(
             run_keys["fit"], y, demos.mask, s, config.epoch_frames)
-        from inference.segmentation import label_states
-        index = np.full(num_ids, -1)
-        index[persistent] = np.arange(len(persistent))
-        labels = label_states(np.maximum(index[seg], 0), demos.behaviour,
-                              demos.mask & (index[seg] >= 0), len(persistent),
-                              len(driving.BEHAVIOURS))
+        labels = pipeline.hungarian_labels(seg, persistent, num_ids, demos.behaviour,
+                                           demos.mask, len(driving.BEHAVIOURS))
         params = pipeline.learned_gaussians(fit, bp_config, y, demos.mask, seg, persistent,
                                             block_frames=s["block_frames"])
         annotated, num_log = s["calibration_epochs"], 4000

@@ -333,6 +333,20 @@ def left_out_states(dwell, persistent):
     return np.setdiff1d(np.flatnonzero(np.asarray(dwell) > 0), persistent)
 
 
+def hungarian_labels(segmentation, persistent, num_ids: int, behaviour, mask,
+                     num_behaviours: int):
+    """The behaviour of each persistent state (in the order of `persistent`): the one-to-one
+    matching of the persistent states' frames to the annotated behaviours
+    (`inference.segmentation.label_states`); frames of the other states are left out."""
+    from inference.segmentation import label_states
+
+    index = np.full(num_ids, -1)
+    index[persistent] = np.arange(len(persistent))
+    in_s_d = np.asarray(mask) & (index[segmentation] >= 0)
+    return label_states(np.maximum(index[segmentation], 0), behaviour, in_s_d, len(persistent),
+                        num_behaviours)
+
+
 def fit_states(key, y, mask, s: dict, epoch_frames: int):
     """BP-HMM fit at the scale settings `s` and the persistent learned states.
 
@@ -636,7 +650,7 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     import jax
 
     from inference import certificate, planning, robust
-    from inference.segmentation import label_states, normalised_hamming
+    from inference.segmentation import normalised_hamming
     from models import driving
     from models.pomdp import POMDP, product_observation
     from models.recordings import standardise
@@ -662,10 +676,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         labels = load_labels(labels_path, persistent, driving.BEHAVIOURS)
         label_source = str(labels_path)
     else:
-        index = np.full(num_ids, -1)
-        index[persistent] = np.arange(K)
-        in_s_d = demos.mask & (index[segmentation] >= 0)
-        labels = label_states(np.maximum(index[segmentation], 0), demos.behaviour, in_s_d, K, nb)
+        labels = hungarian_labels(segmentation, persistent, num_ids, demos.behaviour,
+                                  demos.mask, nb)
         label_source = "hungarian"
         write_json(Path(out_dir) / "pipeline_labels.json", {
             "comment": "BP-HMM state (segmentation id) -> behaviour, for the persistent "
