@@ -201,8 +201,44 @@ one or two sequences only. "targeted" did not help at the pipeline's tries, and 
 chain ended 690 nats below the others (driver 3's straight in a state of its own, the shared
 straight state holding that driver's turn_left blocks).
 
+Ten times the samples (2026-12-24, 0.1 s of travel, "more", 300 + 2700 sweeps: ``--testbed
+travel_s=0.1 --set num_split_merge=8 --set num_resplits=8 --set num_birth_proposals=4
+--num-samples 2700``, at seed 0 with ``--single-block 6``; "states": each chain's mean number
+of states used over its last 300 draws)::
+
+    | seed | R-hat              | Hamming | chains' log posterior      | states           |
+    | 0    | 1.93 / 1.62 / 1.14 | 0.037   | 23298, 23318, 23307, 23308 | 10, 9, 9, 9      |
+    | 1    | 2.19 / 1.10 / 1.61 | 0.038   | 21847, 21822, 21839, 21783 | 8.3, 9, 8, 10    |
+    | 2    | 1.26 / 1.73 / 1.13 | 0.052   | 24655, 24677, 24690, 24647 | 10, 11, 10, 10.5 |
+
+A chain's number of states does change over 3000 sweeps (seed 0: chains 1 to 3 go from 10 or
+11 states to 9 between sweeps 1200 and 2100, their log posteriors rising), but the chains end
+in different modes at every seed: at seeds 0 and 1 one or two chains keep one or two
+transient states more, 20 to 64 nats lower; at seed 2 the chains' log posteriors spread over
+43 nats and one chain ends with 11 states (its Hamming, 0.052, is that of "more" over 300 +
+300 sweeps; the pipeline's fit makes 0.049 there).
+Seed 0's chain 0 (10 states, 86 nats below chain 3 at the last draw) is a local mode of the
+collapsed target itself: six passes of single-block reassignments from the exact collapsed
+conditional (``--single-block``, :func:`single_block_probe`, every state in use a candidate)
+change its log posterior by +1.6 nats and leave its 10 states (the other chains: -0.3 to 0).
+Its smallest state (3 blocks of sequence 1) is wanted: its blocks given by hand to their best
+other states score 16 nats lower, and the chain restarted there (``fit_bphmm(...,
+init_params=...)``, 400 sweeps) has 10 states again from its first 50 sweeps. What separates
+the modes is how several sequences' travel blocks are shared out among the transient states
+at once (chain 0's three larger ones hold 39, 55 and 31 blocks, chain 1's 35, 44 and 40,
+spread differently over the sequences): no single-block, pairwise or one-state move joins
+them. A merge that raises the collapsed target need not be accepted, either: at seed 0's
+chain 3 of the "more" fit above, merging its 4-block state into a 17-block one raises the
+target by 1.7 nats, but a split picks the new state's label among the 20 free ones, so the
+split configuration summed over labels is 20 e^-1.7 = 3.7 times as probable. The merge's log
+ratio is the target's +1.7, the anchors' laws' -1.7, the split's log q (-1.4 to -3.4) and
+-log 20: -4.4 to -6.4 in 19 of the 23 of 2000 tries from that draw that proposed it, lower in
+the other four (a debugging run, not kept; the "gain" of
+``benchmarks/split_merge_diagnosis.py`` is the change at fixed labels).
+
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
-[--num-warmup N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...] [--oracle-shift]
+[--num-warmup N] [--num-samples N] [--set FIELD=VALUE ...] [--testbed FIELD=VALUE ...]
+[--oracle-shift] [--single-block PASSES]
 (--set: any BPHMMConfig field of the fit; --testbed: any TestbedConfig field of the data)
 """
 
@@ -254,11 +290,52 @@ def errors_near_switches(truth, seg, mask, radius=1):
     return wrong.sum() / total, (wrong & near).sum() / total, near.sum() / total
 
 
+def single_block_probe(f, z, mask, score, hyper, passes, rng, small=0.05, reach=2):
+    """Is a chain's draw stable under single-block moves with every continuous variable
+    integrated out? ``passes`` passes over the blocks of the states holding less than
+    ``small`` of the blocks and the ``reach`` blocks either side of each: each block in turn
+    takes a state drawn from its conditional under the collapsed posterior ``score`` (exact,
+    one evaluation per candidate) among every state in use, its sequence's feature switched
+    on, and the feature it left switched off if no block of that sequence uses it any more.
+    A probe of the draw's neighbourhood (the blocks visited depend on z), not a kernel.
+    Returns (f, z) after the passes."""
+    f, z = np.array(f, bool), np.array(z, np.int32)
+
+    @jax.jit
+    def candidates_score(f, z, i, t, cands):
+        def one(k):
+            z_k = z.at[i, t].set(k)
+            f_k = f.at[i, k].set(True)
+            return score(f_k.at[i, z[i, t]].set(jnp.any(z_k[i] == z[i, t])), z_k, *hyper)
+        return jax.vmap(one)(cands)
+
+    for _ in range(passes):
+        sizes = np.bincount(z[mask], minlength=f.shape[1])
+        near = (sizes[z] < small * mask.sum()) & mask
+        sites = near.copy()
+        for shift in range(1, reach + 1):  # the blocks either side, within the sequence
+            sites[:, shift:] |= near[:, :-shift]
+            sites[:, :-shift] |= near[:, shift:]
+        for i, t in zip(*np.nonzero(sites & mask)):
+            cands = np.flatnonzero(np.bincount(z[mask], minlength=f.shape[1]) > 0)
+            logp = np.asarray(candidates_score(jnp.asarray(f), jnp.asarray(z), i, t,
+                                               jnp.asarray(cands, jnp.int32)))
+            p = np.exp(logp - logp.max())
+            k, old = cands[rng.choice(len(cands), p=p / p.sum())], z[i, t]
+            z[i, t] = k
+            f[i, k], f[i, old] = True, np.any(z[i] == old)
+    return f, z
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scale", default="default")
     parser.add_argument("--num-warmup", type=int, default=None)
+    parser.add_argument("--num-samples", type=int, default=None)
+    parser.add_argument("--single-block", type=int, default=0, metavar="PASSES",
+                        help="probe each chain's last draw with PASSES passes of single-block "
+                             "reassignments from the collapsed conditional (see the docstring)")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a BPHMMConfig field of the fit (Python literal), repeatable")
     parser.add_argument("--testbed", action="append", default=[], metavar="FIELD=VALUE",
@@ -274,6 +351,8 @@ def main(argv=None):
     s = pipeline.scale_settings(args.scale)
     if args.num_warmup is not None:
         s["num_warmup"] = args.num_warmup
+    if args.num_samples is not None:
+        s["num_samples"] = args.num_samples
     def fields(items, flag):
         out = {}
         for item in items:
@@ -363,6 +442,13 @@ def main(argv=None):
             print(f"  relabelled onto chain {best}'s states at fixed z: {lp_r:.1f} "
                   f"({lp_r - lp[c]:+.1f} against this chain, {lp_r - lp[best]:+.1f} against "
                   f"chain {best})")
+        if args.single_block:
+            f_p, z_p = single_block_probe(f, z, mask, score, h, args.single_block,
+                                          np.random.default_rng(args.seed))
+            lp_p = float(score(*as_jax(f_p, z_p), *h))
+            sizes = np.bincount(z_p[mask])
+            print(f"  after {args.single_block} passes of single-block reassignments: "
+                  f"{lp_p:.1f} ({lp_p - lp[c]:+.1f}), {int(np.sum(sizes > 0))} states used")
 
 
 if __name__ == "__main__":
