@@ -204,7 +204,7 @@ straight state holding that driver's turn_left blocks).
 Ten times the samples (2026-12-24, 0.1 s of travel, "more", 300 + 2700 sweeps: ``--testbed
 travel_s=0.1 --set num_split_merge=8 --set num_resplits=8 --set num_birth_proposals=4
 --num-samples 2700``, at seed 0 with ``--single-block 6``; "states": each chain's mean number
-of states used over its last 300 draws)::
+of states used over its last 300 draws, printed by the script)::
 
     | seed | R-hat              | Hamming | chains' log posterior      | states           |
     | 0    | 1.93 / 1.62 / 1.14 | 0.037   | 23298, 23318, 23307, 23308 | 10, 9, 9, 9      |
@@ -212,7 +212,7 @@ of states used over its last 300 draws)::
     | 2    | 1.26 / 1.73 / 1.13 | 0.052   | 24655, 24677, 24690, 24647 | 10, 11, 10, 10.5 |
 
 A chain's number of states does change over 3000 sweeps (seed 0: chains 1 to 3 go from 10 or
-11 states to 9 between sweeps 1200 and 2100, their log posteriors rising), but the chains end
+11 states to 9 between their draws 1200 and 1800, their log posteriors rising), but the chains end
 in different modes at every seed: at seeds 0 and 1 one or two chains keep one or two
 transient states more, 20 to 64 nats lower; at seed 2 the chains' log posteriors spread over
 43 nats and one chain ends with 11 states (its Hamming, 0.052, is that of "more" over 300 +
@@ -221,19 +221,14 @@ Seed 0's chain 0 (10 states, 86 nats below chain 3 at the last draw) is a local 
 collapsed target itself: six passes of single-block reassignments from the exact collapsed
 conditional (``--single-block``, :func:`single_block_probe`, every state in use a candidate)
 change its log posterior by +1.6 nats and leave its 10 states (the other chains: -0.3 to 0).
-Its smallest state (3 blocks of sequence 1) is wanted: its blocks given by hand to their best
-other states score 16 nats lower, and the chain restarted there (``fit_bphmm(...,
-init_params=...)``, 400 sweeps) has 10 states again from its first 50 sweeps. What separates
-the modes is how several sequences' travel blocks are shared out among the transient states
-at once (chain 0's three larger ones hold 39, 55 and 31 blocks, chain 1's 35, 44 and 40,
-spread differently over the sequences): no single-block, pairwise or one-state move joins
-them. A merge that raises the collapsed target need not be accepted, either: at seed 0's
-chain 3 of the "more" fit above, merging its 4-block state into a 17-block one raises the
-target by 1.7 nats, but a split picks the new state's label among the 20 free ones, so the
-split configuration summed over labels is 20 e^-1.7 = 3.7 times as probable. The merge's log
-ratio is the target's +1.7, the anchors' laws' -1.7, the split's log q (-1.4 to -3.4) and
--log 20: -4.4 to -6.4 in 19 of the 23 of 2000 tries from that draw that proposed it, lower in
-the other four (a debugging run, not kept; the "gain" of
+What separates the modes is how several sequences' travel blocks are shared out among the
+transient states at once (chain 0's three larger ones hold 39, 55 and 31 blocks, chain 1's 35,
+44 and 40, spread differently over the sequences): the single-block moves do not join them,
+and the sampler's pairwise ones did not in 3000 sweeps. A merge that raises the collapsed
+target at fixed labels need not be accepted, either: a split picks the new state's label
+among the ``n_free`` unused ones, and the ratio carries ``log n_free`` for it, so with 20 free
+labels a merge whose target gain is 1.7 nats leaves a split configuration that, summed over
+its labels, is 20 e^-1.7 = 3.7 times as probable (the "gain" of
 ``benchmarks/split_merge_diagnosis.py`` is the change at fixed labels).
 
 Usage: PYTHONPATH=. python benchmarks/chain_modes.py [--seed 0] [--scale default]
@@ -384,6 +379,11 @@ def main(argv=None):
           f"({share_near:.3f} of all blocks), {ham - ham_near:.3f} from the rest")
     print("chains' mean collapsed log posterior (last 10 draws):",
           np.round(fit.chain_log_posterior().mean(1), 1))
+    draws = np.asarray(fit.samples["states"])  # [chains, draws, N, T]
+    used = np.array([[len(np.unique(d[mask])) for d in chain] for chain in draws])
+    print("states used, each chain's mean over each 300 draws:",
+          [[round(float(part.mean()), 2) for part in np.array_split(row, max(1, row.size // 300))]
+           for row in used])
 
     fam = sw.EmissionFamily(bp_config)
     data = sw.make_data(fam, jnp.asarray(fit.data), jnp.asarray(mask))

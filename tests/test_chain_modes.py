@@ -21,7 +21,7 @@ def test_single_block_probe_moves_blocks_to_the_scores_optimum_and_frees_the_fea
     mask = np.ones((2, 40), bool)
 
     def score(f_, z_, *hyper):
-        return -30.0 * jnp.sum(z_ != jnp.asarray(target)) + 0.0 * sum(hyper)
+        return -30.0 * jnp.sum(z_ != jnp.asarray(target))
 
     f_new, z_new = single_block_probe(f, z, mask, score, (1.0, 2.0, 3.0), 2,
                                       np.random.default_rng(0))
