@@ -73,7 +73,8 @@ import numpy as np
 from benchmarks import common
 from benchmarks.bphmm_data import generate
 from inference import hmm
-from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming
+from inference.gibbs import BPHMMGibbs, fit_bphmm
+from inference.segmentation import normalised_hamming
 from models.bphmm import BPHMMConfig
 
 REFERENCE = {"gaussian": (0.13, 0.13), "ar": (0.26, 0.38)}

@@ -161,7 +161,8 @@ import numpy as np
 
 from benchmarks import common
 from benchmarks.exercise_data import generate
-from inference.gibbs import fit_bphmm, normalised_hamming
+from inference.gibbs import fit_bphmm
+from inference.segmentation import normalised_hamming
 from models.bphmm import BPHMMConfig
 
 VERSIONS = {

@@ -7,7 +7,7 @@ profile with ``wobble_tau_s=0.5, travel_s=0.1``; ``default`` or ``--easy``, the 
 default profile; without either ``TestbedConfig(wobble_tau_s=0.5, travel_s=0.1)``, which was
 the harder settings until the realistic profile became the default and is now the realistic
 profile with short travel), 4 x 14000 frames, exactly as
-``experiments.pipeline.fit_states`` fits: demonstrations and fit keys split from
+``inference.pipeline.fit_states`` fits: demonstrations and fit keys split from
 ``PRNGKey(seed)`` as the pipeline does, standardised, masked frames zeroed,
 ``models.recordings.block_average``, ``fit_bphmm`` (sequential chains, over-dispersed starts),
 the point segmentation expanded back to frames (``models.recordings.expand_blocks``).
@@ -229,7 +229,7 @@ def persistent_per_draw(states, block, num_frames, mask, epoch_frames) -> np.nda
 
 def last_draw_collapsed(fit, config, y, mask) -> list:
     """log p(y, F, z | hyperparameters) of each chain's last draw, every continuous variable
-    integrated out (:func:`inference.sweep.collapsed_log_posterior`), at that draw's
+    integrated out (:func:`inference.collapsed.collapsed_log_posterior`), at that draw's
     hyperparameters and at the config's values: [C] pairs (own, fixed)."""
     import jax.numpy as jnp
 
@@ -270,7 +270,7 @@ def one_run(spec: dict) -> dict:
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     testbed = testbed_config(spec)
-    # The pipeline's keys (experiments.pipeline.run_pipeline).
+    # The pipeline's keys (experiments/pipeline.py, run_pipeline).
     k_demo, k_fit = jax.random.split(jax.random.PRNGKey(spec["seed"]), 7)[:2]
     demos = driving.demonstrations(k_demo, testbed, spec["sequences"], spec["frames"])
     y, _ = standardise(demos.y, demos.mask)

@@ -28,8 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from inference import collapsed
 from inference import sweep as sw
-from inference.gibbs import fit_bphmm, normalised_hamming
+from inference.gibbs import fit_bphmm
+from inference.segmentation import normalised_hamming
 from models import driving
 from models.bphmm import BPHMMConfig
 from models.recordings import standardise
@@ -38,7 +40,7 @@ from models.recordings import standardise
 def collapsed_log_posterior(fam, data, f, z, gamma=1.0, kappa=10.0, ibp_mass=2.0):
     """(transitions, features, emissions, total) of log p(F, z | y, hyperparameters)."""
     prior = fam.prior(data, f.shape[1])
-    parts = sw.collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass)
+    parts = collapsed.collapsed_log_posterior(f, z, data, fam, prior, gamma, kappa, ibp_mass)
     return tuple(round(float(v), 1) for v in (*parts, sum(parts)))
 
 

@@ -1,11 +1,11 @@
 """Why the testbed's chains disagree (issue 10: R-hat above 1.1 on the pipeline's fit).
 
-Runs the pipeline's BP-HMM fit of the driver testbed (``experiments.pipeline.fit_states`` at
+Runs the pipeline's BP-HMM fit of the driver testbed (``inference.pipeline.fit_states`` at
 the given scale and seed: four chains, default profile, Gaussian emissions on 12-frame
 blocks with sequence offsets) and, at each chain's last draw:
 
 1. the collapsed log posterior ``log p(y, F, z | hyperparameters)``
-   (:func:`inference.sweep.collapsed_log_posterior`, every chain at the best chain's
+   (:func:`inference.collapsed.collapsed_log_posterior`, every chain at the best chain's
    hyperparameters, so that the numbers compare) and the states each chain uses per sequence
    with the true behaviour each one mostly covers;
 2. the best single swap of the swap move (two features exchange their labels in one
@@ -339,7 +339,7 @@ def main(argv=None):
                         help="subtract each driver's posture (from the truth) before the fit")
     args = parser.parse_args(argv)
 
-    from experiments import pipeline
+    from inference import pipeline
     from models import driving
     from models.recordings import standardise
 

@@ -2,7 +2,7 @@
 
 The pipeline decodes a session's log for counting with the learned Gaussians moved to the
 session's driver by the first half of its annotated epochs
-(``experiments.pipeline.driver_adapted_gaussians``). This compares, on fresh sessions (new
+(``inference.pipeline.driver_adapted_gaussians``). This compares, on fresh sessions (new
 drivers) and on the epochs after the annotated ones, the epoch errors (rule "end") of:
 
 * ``none``: the learned Gaussians as they are (a new driver's: population means, wider
@@ -14,7 +14,7 @@ drivers) and on the epochs after the annotated ones, the epoch errors (rule "end
 
 Models (``--model``): ``coverage``, the certificate coverage study's fixed model (one Gaussian
 per behaviour from population frames, ``experiments.certificate_coverage.fixed_model``; cheap),
-or ``pipeline``, the pipeline's fit at ``--seed`` (``experiments.pipeline.fit_states``, about 5
+or ``pipeline``, the pipeline's fit at ``--seed`` (``inference.pipeline.fit_states``, about 5
 minutes), whose first session is the pipeline's own log.
 
 Measured 2026-12-24 (total errors over the sessions)::
@@ -48,7 +48,9 @@ def main(argv=None):
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    from experiments import certificate_coverage, pipeline
+    from experiments import certificate_coverage
+    from inference import pipeline
+    from inference.pipeline import testbed
     from inference.segmentation import decode_epochs
     from models import driving
     from models.recordings import standardise
@@ -63,15 +65,15 @@ def main(argv=None):
         keys = list(jax.random.split(jax.random.PRNGKey(7 + args.seed), 16))
     else:
         s = pipeline.scale_settings("default")
-        run_keys = dict(zip(pipeline.RUN_KEYS, jax.random.split(jax.random.PRNGKey(args.seed),
-                                                                len(pipeline.RUN_KEYS))))
+        run_keys = dict(zip(testbed.RUN_KEYS, jax.random.split(jax.random.PRNGKey(args.seed),
+                                                                len(testbed.RUN_KEYS))))
         demos = driving.demonstrations(run_keys["demo"], config, s["num_sequences"],
                                        s["num_frames"])
         y, standardiser = standardise(demos.y, demos.mask)
         y = np.where(demos.mask[..., None], y, 0.0)
         fit, bp_config, seg, num_ids, _, persistent = pipeline.fit_states(
             run_keys["fit"], y, demos.mask, s, config.epoch_frames)
-        labels = pipeline.hungarian_labels(seg, persistent, num_ids, demos.behaviour,
+        labels = testbed.hungarian_labels(seg, persistent, num_ids, demos.behaviour,
                                            demos.mask, len(driving.BEHAVIOURS))
         params = pipeline.learned_gaussians(fit, bp_config, y, demos.mask, seg, persistent,
                                             block_frames=s["block_frames"])

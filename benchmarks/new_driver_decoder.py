@@ -4,18 +4,18 @@ Builds one Gaussian per behaviour from the testbed's demonstrations at their TRU
 BP-HMM, so only the decoder's construction is compared) in three ways, and measures each:
 
 * ``pooled``: the sample mean and covariance of each behaviour's frames
-  (``experiments.pipeline.state_gaussians``);
-* ``new driver``: ``experiments.pipeline.new_driver_gaussians`` (means averaged over the
+  (``inference.pipeline.state_gaussians``);
+* ``new driver``: ``inference.pipeline.new_driver_gaussians`` (means averaged over the
   demonstrations, within-demonstration covariance plus one shared between-driver covariance),
   what the pipeline uses with sequence offsets;
 * ``adapted``: ``new driver`` moved to the session log's own driver by the first half of its
-  annotated epochs (``experiments.pipeline.driver_adapted_gaussians``: each mean from the
+  annotated epochs (``inference.pipeline.driver_adapted_gaussians``: each mean from the
   frames of the epochs that hold its behaviour, each covariance theirs shrunk towards the
   learned one), what the pipeline's counting decoder does since 2026-12-24
   (``session_stage``; the second half bounds its errors).
 
 For each: the diagonal of the confusion matrix on population frames (a fresh driver per frame,
-``experiments.pipeline.measured_confusion``, the truth's E) and the epoch decoding accuracy on
+``inference.pipeline.testbed.measured_confusion``, the truth's E) and the epoch decoding accuracy on
 the session log after its annotated epochs (``decode_epochs(rule="end")``, as the pipeline).
 
 Measured (seed 0, default scale, 2026-12-24; behaviours in ``models.driving.BEHAVIOURS``
@@ -68,15 +68,16 @@ def main(argv=None):
                              "against adapted decoder, per-behaviour errors")
     args = parser.parse_args(argv)
 
-    from experiments import pipeline
+    from inference import pipeline
+    from inference.pipeline import testbed
     from inference.segmentation import decode_epochs
     from models import driving
     from models.recordings import standardise
 
     config = driving.TestbedConfig()
     s = pipeline.scale_settings(args.scale)
-    keys = dict(zip(pipeline.RUN_KEYS, jax.random.split(jax.random.PRNGKey(args.seed),
-                                                        len(pipeline.RUN_KEYS))))
+    keys = dict(zip(testbed.RUN_KEYS, jax.random.split(jax.random.PRNGKey(args.seed),
+                                                        len(testbed.RUN_KEYS))))
     demos = driving.demonstrations(keys["demo"], config, s["num_sequences"], s["num_frames"])
     y, standardiser = standardise(demos.y, demos.mask)
     y = np.where(demos.mask[..., None], y, 0.0)
@@ -97,7 +98,7 @@ def main(argv=None):
     print(f"seed {args.seed}, scale {args.scale}; behaviours {driving.BEHAVIOURS}")
     print("| decoder | true E diagonal (min) | epoch accuracy (log) |")
     for name, params in (("pooled", pooled), ("new driver", new), ("adapted", adapted)):
-        C = pipeline.measured_confusion(keys["truth"], params, standardiser, nb,
+        C = testbed.measured_confusion(keys["truth"], params, standardiser, nb,
                                         args.truth_samples, config)
         diag = np.diag(C)
         print(f"| {name} | {' '.join(f'{v:.3f}' for v in diag)} ({diag.min():.3f}) | "

@@ -9,7 +9,7 @@ One chain on one of two data sets:
 * ``--data testbed``: the pipeline's fit of the driver testbed (default profile; ``--data
   harder``: issue 10's harder settings, the clean profile with ``wobble_tau_s=0.5,
   travel_s=0.1``, as ``benchmarks/bphmm_blocks.py --testbed harder``), 4 x 14000 frames,
-  demonstrations and fit key split from ``PRNGKey(seed)`` as ``experiments.pipeline`` does,
+  demonstrations and fit key split from ``PRNGKey(seed)`` as ``experiments/pipeline.py`` does,
   standardised, 12-frame block averages, Gaussian emissions with sequence offsets c = 0.2,
   L = 30,
 
@@ -78,7 +78,7 @@ def exercise(seed):
 
 
 def testbed(seed, block=12, harder=False):
-    """The pipeline's block-averaged fit data (experiments.pipeline.fit_states)."""
+    """The pipeline's block-averaged fit data (inference.pipeline.fit_states)."""
     from models import driving
     from models.recordings import block_average, standardise
 

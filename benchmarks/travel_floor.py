@@ -9,7 +9,7 @@ the behaviour whose Gaussian, fitted from the truth to the settled blocks of tha
 (at least ``ceil(travel_frames / block) + 1`` blocks after a switch), gives it the highest
 density, with no HMM and no learning. ``--per-driver`` fits each driver's own Gaussians.
 
-Data exactly as the pipeline fits them (``experiments.pipeline.fit_states``): demonstrations
+Data exactly as the pipeline fits them (``inference.pipeline.fit_states``): demonstrations
 from ``PRNGKey(seed)`` split as the pipeline does, at the scale's size, standardised, masked
 frames zeroed, ``models.recordings.block_average``; the truth is the behaviour at each block's
 first frame, as ``benchmarks/chain_modes.py`` scores the fit. Prints, per ``travel_s``, the
@@ -79,7 +79,7 @@ def main(argv=None):
     parser.add_argument("--per-driver", action="store_true")
     args = parser.parse_args(argv)
 
-    from experiments import pipeline
+    from inference import pipeline
     from models import driving
     from models.recordings import block_average, standardise
 

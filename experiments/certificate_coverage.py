@@ -72,17 +72,17 @@ def one_repetition(key, s, num_epochs, config, standardiser, params, E_L, E_L_lo
     """One fresh session -> both certificates and the truth they should contain."""
     import jax
 
-    from experiments.pipeline import (
+    from inference import certificate, planning
+    from inference.pipeline import (
         DELTA,
         PLAN_SEARCH,
-        calibration_stage,
         certify_stage,
         naive_certificate,
         pac_stage,
         session_stage,
-        truth_in_set,
     )
-    from inference import certificate, planning, robust
+    from inference.pipeline.testbed import calibration_stage, truth_in_set
+    from inference.planning import robust
     from models import driving
     from models.pomdp import POMDP, product_observation
 
@@ -181,9 +181,10 @@ def run(*, scale: str = "default", seed: int = 0, out_dir=FIGURES,
     import jax
     from tqdm import tqdm
 
-    from experiments.pipeline import DELTA, PLAN_SEARCH, label_confusion, measured_confusion
     from inference import planning
     from inference.observation import observation_matrix
+    from inference.pipeline import DELTA, PLAN_SEARCH, label_confusion
+    from inference.pipeline.testbed import measured_confusion
     from models import driving
 
     s = SCALES[check_scale(scale)]

@@ -1,6 +1,6 @@
 """The paper's Fig. 1 (framework) and Fig. 3 (BP-AR-HMM graphical model), drawn from the code.
 
-`framework` draws `experiments.pipeline.STAGES`, the stages the pipeline actually runs, with the
+`framework` draws `inference.pipeline.STAGES`, the stages the pipeline actually runs, with the
 function that implements each. `graphical_model` draws the plate diagram of the NumPyro model
 `models.bphmm` from numpyro's own dependency analysis (`get_model_relations`), so the picture
 changes when the model does.
@@ -105,7 +105,7 @@ def draw_graphical_model(relations):
 def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES) -> dict:
     check_scale(scale)
     use_agg_backend()
-    from experiments.pipeline import STAGES
+    from inference.pipeline import STAGES
 
     framework = save_outputs(out_dir, "framework", {"stages": list(STAGES)}, draw_framework(STAGES))
     relations = model_relations("ar")

@@ -67,7 +67,8 @@ def run_comparison(*, scale: str = "default", seed: int = 0, only=None) -> dict:
     import jax
 
     from inference.fitted import block_standard_error, paired_difference
-    from inference.gibbs import fit_bphmm, normalised_hamming
+    from inference.gibbs import fit_bphmm
+    from inference.segmentation import normalised_hamming
     from inference.sweep import EmissionFamily
     from models import driving
     from models.bphmm import BPHMMConfig

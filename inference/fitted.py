@@ -1,8 +1,8 @@
 """Use a fitted BP-(AR-)HMM: decode new recordings, score held-out data, save and load fits.
 
-The methods :meth:`inference.gibbs.BPHMMResult.decode`, ``.log_predictive``,
-``.pointwise_log_likelihood``, ``.save`` and ``BPHMMResult.load`` are thin wrappers around the
-functions here.
+The functions take arrays (a fit's draws, its config and mask), not the result object; the
+methods :meth:`inference.result.BPHMMResult.decode`, ``.log_predictive``,
+``.pointwise_log_likelihood``, ``.save`` and ``BPHMMResult.load`` call them.
 
 A new sequence and the plug-in predictive
 -----------------------------------------
@@ -53,15 +53,15 @@ from jaxtyping import ArrayLike, Bool, Float
 
 from inference import hmm
 from inference import sweep as sw
-from inference.segmentation import match_labels
+from inference.segmentation import match_labels, relabel_first_appearance
 from models.bphmm import BPHMMConfig, emission_sites
 from models.validation import check_int
 
-__all__ = ["FORMAT_VERSION", "Decoding", "LogPredictive", "PredictiveDraws",
-           "block_standard_error", "decode", "load_result", "log_predictive",
-           "paired_difference", "pointwise_log_likelihood", "predictive_draws", "save_result"]
+__all__ = ["Decoding", "LogPredictive", "PredictiveDraws", "FORMAT_VERSION",
+           "block_standard_error", "check_new_data", "decode", "read_fit", "log_predictive",
+           "paired_difference", "pointwise_log_likelihood", "predictive_draws", "save_fit"]
 
-# Version of the file written by save_result; load_result refuses any other.
+# Version of the file written by save_fit; read_fit refuses any other.
 FORMAT_VERSION = 1
 _GROUP = "bphmm_fit"
 
@@ -152,20 +152,25 @@ def _draw_indices(num_flat: int, point: int, max_draws: int) -> np.ndarray:
     return np.unique(picked)
 
 
-def predictive_draws(result, *, max_draws: int = 100) -> PredictiveDraws:
-    """The plug-in HMMs of at most ``max_draws`` evenly spaced draws of a fit (all chains)."""
-    cfg = result.config
+def predictive_draws(samples: dict, config: BPHMMConfig, mask, point: int, *,
+                     max_draws: int = 100) -> PredictiveDraws:
+    """The plug-in HMMs of at most ``max_draws`` evenly spaced draws of a fit (all chains).
+
+    samples: site -> [C, M, ...] (``states`` [C, M, N, T] among them); mask [N, T] the training
+    mask; point: the flat (chain-major) index of the point draw, whose states relabelled by
+    first appearance are the labels decodes are reported in.
+    """
+    cfg = config
     num_feat = cfg.num_features
-    z_all = result.samples["states"]
+    z_all = samples["states"]
     flat = z_all.reshape((-1,) + z_all.shape[2:])
-    point = result._point()
     picked = _draw_indices(len(flat), point, max_draws)
-    mask = np.asarray(result.mask, bool)
+    mask = np.asarray(mask, bool)
     extent = np.asarray(sw.extent_mask(jnp.asarray(mask)))
-    point_labels = result.segmentation
+    point_labels = relabel_first_appearance(flat[point], mask)[0]
 
     def site(name):
-        arr = result.samples[name]
+        arr = samples[name]
         return arr.reshape((-1,) + arr.shape[2:])[picked]
 
     def hyper(name):
@@ -242,22 +247,25 @@ def _averaged_marginals(fam, draws, y, mask, usable, num_labels):
     return total / draws.active.shape[0]
 
 
-def _prepare(result, y, mask):
-    """Validated new data (the same checks and messages as fit_bphmm) and its usable frames."""
-    dim = result.samples[emission_sites(result.config)[1]].shape[-1]
+def check_new_data(config: BPHMMConfig, dim: int, y, mask):
+    """New data validated for a fit with frames of `dim` dimensions (the same checks and
+    messages as fit_bphmm): (y, mask) as jax arrays."""
     y_arr = np.asarray(y)
     if y_arr.ndim == 3 and y_arr.shape[-1] != dim:
         raise ValueError(f"y has {y_arr.shape[-1]} dims per frame but the model was fitted "
                          f"to {dim}")
-    y, mask = sw.validate_data(y, mask, result.config)
-    fam = sw.EmissionFamily(result.config)
+    return sw.validate_data(y, mask, config)
+
+
+def _prepare(config, dim, y, mask):
+    """Validated new data and its usable frames (:func:`check_new_data`)."""
+    y, mask = check_new_data(config, dim, y, mask)
+    fam = sw.EmissionFamily(config)
     return fam, y, mask, fam.usable(mask)
 
 
-def _draws_of(result, max_draws):
-    """The result's cached plug-in draws when it keeps them (BPHMMResult does), else new."""
-    cached = getattr(result, "_predictive_draws", None)
-    return cached(max_draws) if cached else predictive_draws(result, max_draws=max_draws)
+def _frame_dim(draws: PredictiveDraws) -> int:
+    return draws.emission[1].shape[-1]  # the covariances [S, L, D, D]
 
 
 def _as_jax(draws: PredictiveDraws, dtype) -> PredictiveDraws:
@@ -282,14 +290,14 @@ def _log_mean_exp_with_se(scores):
     return np.asarray(est), se, w.sum(0) ** 2 / np.sum(w ** 2, 0)
 
 
-def log_predictive(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None = None,
-                   *, skip_frames: int = 0, score_mask: Bool[ArrayLike, "N T"] | None = None,
-                   block_frames: int = 100, max_draws: int = 100,
-                   draws: PredictiveDraws | None = None) -> LogPredictive:
+def log_predictive(draws: PredictiveDraws, config: BPHMMConfig, y: Float[ArrayLike, "N T D"],
+                   mask: Bool[ArrayLike, "N T"] | None = None, *, skip_frames: int = 0,
+                   score_mask: Bool[ArrayLike, "N T"] | None = None,
+                   block_frames: int = 100) -> LogPredictive:
     """Held-out log predictive density of new sequences (see the module docstring).
 
     Args:
-      result: a fitted :class:`inference.gibbs.BPHMMResult`.
+      draws: the fit's plug-in HMMs (:func:`predictive_draws`); config: the fit's config.
       y: [N, T, D] new sequences (D as in training); mask: [N, T] bool or None.
       skip_frames: frames at the start of each sequence that are conditioned on, not scored.
       score_mask: [N, T] bool or None: score only these frames (each by its one-step
@@ -297,11 +305,10 @@ def log_predictive(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "
         models with different AR orders on the same frames, pass the frames every model can
         score, e.g. those whose largest-order lags are observed.
       block_frames: length of the blocks of ``per_block``.
-      max_draws: posterior draws used (evenly spaced over all chains).
     """
     skip_frames = check_int("skip_frames", skip_frames, 0)
     block_frames = check_int("block_frames", block_frames, 1)
-    fam, y, mask, usable = _prepare(result, y, mask)
+    fam, y, mask, usable = _prepare(config, _frame_dim(draws), y, mask)
     scored = usable & (jnp.arange(y.shape[1]) >= skip_frames)[None]
     if score_mask is not None:
         score_mask = np.asarray(score_mask)
@@ -314,7 +321,6 @@ def log_predictive(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "
         n = int(np.flatnonzero(frames == 0)[0])
         raise ValueError(f"sequence {n} has no frame to score (skip_frames={skip_frames}, "
                          f"score_mask and the model's usable frames leave none)")
-    draws = _draws_of(result, max_draws) if draws is None else draws
     blocks = np.asarray(jax.jit(_block_scores, static_argnums=(0, 5))(
         fam, _as_jax(draws, y.dtype), y, mask, scored, block_frames), np.float64)
     est, se, ess = _log_mean_exp_with_se(blocks.sum(-1))
@@ -324,12 +330,11 @@ def log_predictive(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "
                          float(np.sqrt(np.sum(se ** 2))), per_block)
 
 
-def decode(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | None = None, *,
-           max_draws: int = 100,
-           draws: PredictiveDraws | None = None) -> Decoding:
-    """States of new sequences under a fit, in the training labels (module docstring)."""
-    fam, y, mask, usable = _prepare(result, y, mask)
-    draws = _draws_of(result, max_draws) if draws is None else draws
+def decode(draws: PredictiveDraws, config: BPHMMConfig, y: Float[ArrayLike, "N T D"],
+           mask: Bool[ArrayLike, "N T"] | None = None) -> Decoding:
+    """States of new sequences under a fit's plug-in HMMs (:func:`predictive_draws`), in the
+    training labels (module docstring)."""
+    fam, y, mask, usable = _prepare(config, _frame_dim(draws), y, mask)
     jdraws = _as_jax(draws, y.dtype)
     p = draws.point
     point_params = fam.params_cls(*[a[p] for a in jdraws.emission])
@@ -345,22 +350,23 @@ def decode(result, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayLike, "N T"] | 
                     _log_mean_exp_with_se(np.asarray(scores).sum(-1))[0])
 
 
-def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: int = 0,
+def pointwise_log_likelihood(samples: dict, config: BPHMMConfig, y: Float[ArrayLike, "N T D"],
+                             mask: Bool[ArrayLike, "N T"], *, block_frames: int = 100,
+                             skip_frames: int = 0,
                              score_mask: Bool[ArrayLike, "N T"] | None = None,
-                             y: Float[ArrayLike, "N T D"] | None = None,
                              ) -> Float[np.ndarray, "C M N B"]:
     """[C, M, N, B] log p(y_block | earlier frames, f_i, eta_i, theta) of every draw.
 
-    Blocks are ``block_frames`` frames long (the last one may be shorter); frames before
+    samples: the fit's draws (site -> [C, M, ...]); y, mask: its training data. Blocks are
+    ``block_frames`` frames long (the last one may be shorter); frames before
     ``skip_frames``, and frames outside ``score_mask`` ([N, T] bool, optional), are
-    conditioned on, not scored (as in :func:`log_predictive`). ``y``: the training data
-    (stored by fit_bphmm; needed again only for a result built by hand).
+    conditioned on, not scored (as in :func:`log_predictive`).
     """
     block_frames = check_int("block_frames", block_frames, 1)
     skip_frames = check_int("skip_frames", skip_frames, 0)
-    y = result.data if y is None else y
-    cfg = result.config
-    fam, y, mask, usable = _prepare(result, y, result.mask)
+    cfg = config
+    dim = samples[emission_sites(cfg)[1]].shape[-1]
+    fam, y, mask, usable = _prepare(cfg, dim, y, mask)
     num_frames = y.shape[1]
     block_of = jnp.arange(num_frames) // block_frames
     num_blocks = int(block_of[-1]) + 1
@@ -370,8 +376,8 @@ def pointwise_log_likelihood(result, *, block_frames: int = 100, skip_frames: in
     # The training sequences' own offsets are part of each draw (sequence_effects).
     offsets = ("emission_offsets",) if cfg.sequence_effects is not None else ()
     names = ("features", "transition_weights") + emission_sites(cfg) + offsets
-    chains, per_chain = result.samples["features"].shape[:2]
-    flat = [jnp.asarray(result.samples[n].reshape((-1,) + result.samples[n].shape[2:]))
+    chains, per_chain = samples["features"].shape[:2]
+    flat = [jnp.asarray(samples[n].reshape((-1,) + samples[n].shape[2:]))
             for n in names]
 
     @jax.jit
@@ -414,29 +420,30 @@ def _config_from_json(text: str) -> BPHMMConfig:
     return BPHMMConfig(**values)
 
 
-def save_result(result, path) -> None:
+def save_fit(path, idata, *, states, stats: dict, mask, data, config: BPHMMConfig,
+             max_candidates: int, point_from: str) -> None:
     """Write a fit to one netCDF file (arviz groups plus a ``bphmm_fit`` group), atomically.
 
-    The file holds ``result.idata`` (posterior, sample_stats, log_likelihood), and in the
-    ``bphmm_fit`` group the state sequences of every draw (compressed), the raw per-draw
-    statistics, the mask, the training data, the config (JSON) and ``format_version``.
+    The file holds ``idata`` (posterior, sample_stats, log_likelihood), and in the
+    ``bphmm_fit`` group the state sequences of every draw (``states`` [C, M, N, T],
+    compressed), the raw per-draw statistics, the mask, the training data (or None), the
+    config (JSON), the point estimate's settings and ``format_version``.
     """
     import xarray as xr
 
-    idata = result.idata.copy()
-    st = result.stats
-    data_vars = {"states": (("chain", "draw", "sequence", "frame"), result.samples["states"]),
-                 "mask": (("sequence", "frame"), np.asarray(result.mask))}
-    if result.data is not None:  # kept for pointwise_log_likelihood after loading
-        data_vars["data"] = (("sequence", "frame", "dim"), np.asarray(result.data))
-    for name, arr in st.items():
+    idata = idata.copy()
+    data_vars = {"states": (("chain", "draw", "sequence", "frame"), states),
+                 "mask": (("sequence", "frame"), np.asarray(mask))}
+    if data is not None:  # kept for pointwise_log_likelihood after loading
+        data_vars["data"] = (("sequence", "frame", "dim"), np.asarray(data))
+    for name, arr in stats.items():
         arr = np.asarray(arr)
         dims = ("chain", "draw") + tuple(f"{name}_dim{i}" for i in range(arr.ndim - 2))
         data_vars[f"stat_{name}"] = (dims, arr)
     fit = xr.Dataset(data_vars, attrs={"format_version": FORMAT_VERSION,
-                                       "config": _config_to_json(result.config),
-                                       "max_candidates": int(result.max_candidates),
-                                       "point_from": result.point_from})
+                                       "config": _config_to_json(config),
+                                       "max_candidates": int(max_candidates),
+                                       "point_from": point_from})
     idata.add_groups({_GROUP: fit})
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
@@ -451,11 +458,11 @@ def save_result(result, path) -> None:
         raise
 
 
-def load_result(path):
-    """Read a file written by :func:`save_result`; returns a :class:`BPHMMResult`."""
+def read_fit(path) -> dict:
+    """Read a file written by :func:`save_fit`: a dict of ``samples``, ``stats``, ``config``,
+    ``mask``, ``data`` (or None), ``max_candidates`` and ``point_from`` (the fields of
+    :class:`inference.result.BPHMMResult`; :func:`inference.result.load_result` builds one)."""
     import xarray as xr
-
-    from inference.gibbs import BPHMMResult
 
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -476,7 +483,8 @@ def load_result(path):
     samples["states"] = fit["states"].values
     stats = {name[len("stat_"):]: fit[name].values for name in fit.data_vars
              if name.startswith("stat_")}
-    return BPHMMResult(None, samples, stats, config, fit["mask"].values.astype(bool),
-                       max_candidates=int(fit.attrs["max_candidates"]),
-                       data=fit["data"].values if "data" in fit else None,
-                       point_from=str(fit.attrs.get("point_from", "best_chain")))
+    return {"samples": samples, "stats": stats, "config": config,
+            "mask": fit["mask"].values.astype(bool),
+            "data": fit["data"].values if "data" in fit else None,
+            "max_candidates": int(fit.attrs["max_candidates"]),
+            "point_from": str(fit.attrs.get("point_from", "best_chain"))}

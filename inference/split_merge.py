@@ -2,8 +2,8 @@
 
 Target: ``p(F, z | y, ibp_mass, gamma, kappa)`` with every continuous variable integrated out
 (``z`` at every frame, trailing padding included, as the chain generates it):
-the feature weights (Beta-Bernoulli, :func:`inference.sweep.feature_log_marginal`), the
-transition weights (Dirichlet-multinomial, :func:`inference.sweep.transition_log_marginal`) and
+the feature weights (Beta-Bernoulli, :func:`inference.collapsed.feature_log_marginal`), the
+transition weights (Dirichlet-multinomial, :func:`inference.collapsed.transition_log_marginal`) and
 the emission parameters (conjugate marginal likelihood). The move reads no transition weight,
 emission parameter or feature weight, so step 6 of the sweep, which draws all of them from
 their conditionals given the new ``(F, z)``, completes it into an exact Gibbs step.
@@ -74,7 +74,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.special import logsumexp
 
-from inference.sweep import feature_log_marginal, transition_counts, transition_log_marginal
+from inference.collapsed import feature_log_marginal, transition_counts, transition_log_marginal
 
 __all__ = ["collapsed_pair_log_target", "resplit_once", "split_merge", "split_merge_once",
            "swap_once", "swaps"]

@@ -136,9 +136,24 @@ def load_recordings(path, *, nan_policy: str = "error", max_gap: int = 5,
         rec = _read_npz(path, dtype)
     else:
         raise RecordingError(f"{path}: unknown format {path.suffix!r} (expected .csv or .npz)")
+    return check_recordings(rec, nan_policy=nan_policy, max_gap=max_gap, num_dims=num_dims,
+                            num_lanes=num_lanes, num_actions=num_actions, num_labels=num_labels,
+                            min_length=min_length, name=str(path))
+
+
+def check_recordings(rec: Recordings, *, nan_policy: str = "error", max_gap: int = 5,
+                     num_dims: int | None = None, num_lanes: int | None = None,
+                     num_actions: int | None = None, num_labels: int | None = None,
+                     min_length: int = 1, name: str = "recordings") -> Recordings:
+    """Validate in-memory `Recordings` as :func:`load_recordings` validates a file (same
+    options; `name` stands for the file in errors) and apply the NaN policy."""
+    if nan_policy not in NAN_POLICIES:
+        raise ValueError(f"nan_policy must be one of {NAN_POLICIES}, got {nan_policy!r}")
+    if int(max_gap) < 0:
+        raise ValueError(f"max_gap must be >= 0, got {max_gap}")
     ranges = {"lane": num_lanes, "front": 2, "action": num_actions, "label": num_labels}
-    _validate(path, rec, num_dims=num_dims, ranges=ranges, min_length=min_length)
-    return _apply_nan_policy(path, rec, nan_policy, int(max_gap))
+    _validate(name, rec, num_dims=num_dims, ranges=ranges, min_length=min_length)
+    return _apply_nan_policy(name, rec, nan_policy, int(max_gap))
 
 
 def save_recordings(path, rec: Recordings) -> Path:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import pipeline, reproduce
+from inference import pipeline as library
 
 PAPER_FIGURES = {
     "framework", "trajectories", "graphical_model", "segmentation", "mcmc_diagnostics",
@@ -57,7 +58,7 @@ def test_model_figures(tmp_path):
     fig_model.run(scale="tiny", out_dir=tmp_path)
     framework = json.loads((tmp_path / "framework.json").read_text())
     assert [s["function"] for s in framework["stages"]] == [
-        s["function"] for s in pipeline.STAGES]
+        s["function"] for s in library.STAGES]
     graph = json.loads((tmp_path / "graphical_model.json").read_text())
     assert {"features", "feature_weights", "transition_weights", "states"} <= set(graph["sites"])
     # The states depend on the features and the transition weights, as in the paper's Fig. 3.
@@ -70,15 +71,15 @@ def test_labels_file_round_trip_and_errors(tmp_path):
     behaviours = ("a", "b", "c")
     path = tmp_path / "labels.json"
     path.write_text(json.dumps({"labels": {"0": "c", "1": "a"}}))
-    np.testing.assert_array_equal(pipeline.load_labels(path, [0, 1], behaviours), [2, 0])
-    np.testing.assert_array_equal(pipeline.load_labels(path, [1, 0], behaviours), [0, 2])
+    np.testing.assert_array_equal(library.load_labels(path, [0, 1], behaviours), [2, 0])
+    np.testing.assert_array_equal(library.load_labels(path, [1, 0], behaviours), [0, 2])
     with pytest.raises(ValueError, match=r"no label for learned state\(s\) \[4\]"):
-        pipeline.load_labels(path, [0, 1, 4], behaviours)
+        library.load_labels(path, [0, 1, 4], behaviours)
     with pytest.raises(ValueError, match="not one of the persistent states"):
-        pipeline.load_labels(path, [0], behaviours)
+        library.load_labels(path, [0], behaviours)
     path.write_text(json.dumps({"labels": {"0": "zebra"}}))
     with pytest.raises(ValueError, match="'zebra'"):
-        pipeline.load_labels(path, [0], behaviours)
+        library.load_labels(path, [0], behaviours)
 
 
 def test_driver_adapted_means_come_from_held_annotated_frames_only():
@@ -100,7 +101,7 @@ def test_driver_adapted_means_come_from_held_annotated_frames_only():
     mask = np.ones((len(behaviour), 5), bool)
     mask[4, :2] = False
     frames[4, :2] = np.nan  # missing frames are NaN; the mask leaves them out
-    got = pipeline.driver_adapted_gaussians(frames, mask, behaviour, learned, labels,
+    got = library.driver_adapted_gaussians(frames, mask, behaviour, learned, labels,
                                             min_frames=3)
     hold0 = frames[[1, 2, 7]].reshape(-1, 2)  # behaviour 0 held in epochs 1, 2 and 7
     hold1 = np.concatenate([frames[4, 2:], frames[5]])
@@ -138,17 +139,17 @@ def test_session_stage_bounds_the_decoder_on_the_epochs_it_did_not_adapt_on():
     budget = certificate.split_budget(0.05)
 
     def stage(share):
-        return pipeline.session_stage(log, standardiser, learned, labels, nb, annotated,
+        return library.session_stage(log, standardiser, learned, labels, nb, annotated,
                                       config.num_lanes, 2, len(driving.ACTIONS), budget,
                                       adapt_share=share)
 
-    adapted = pipeline.driver_adapted_gaussians(frames[:150], log.mask[:150], b[:150], learned,
+    adapted = library.driver_adapted_gaussians(frames[:150], log.mask[:150], b[:150], learned,
                                                 labels)
-    assert np.any(decode_epochs(frames, log.mask, adapted, rule=pipeline.EPOCH_RULE)
-                  != decode_epochs(frames, log.mask, learned, rule=pipeline.EPOCH_RULE))
+    assert np.any(decode_epochs(frames, log.mask, adapted, rule=library.EPOCH_RULE)
+                  != decode_epochs(frames, log.mask, learned, rule=library.EPOCH_RULE))
     for share, params, start in ((0.5, adapted, 150), (0.0, learned, 0)):
         got = stage(share)
-        want = decode_epochs(frames, log.mask, params, rule=pipeline.EPOCH_RULE)
+        want = decode_epochs(frames, log.mask, params, rule=library.EPOCH_RULE)
         np.testing.assert_array_equal(got["decoded"], want)
         ok = want[start:annotated] >= 0
         assert got["adapted_epochs"] == start

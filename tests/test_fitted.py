@@ -16,7 +16,9 @@ import pytest
 from scipy.special import logsumexp
 
 from inference import fitted
-from inference.gibbs import BPHMMResult, fit_bphmm, normalised_hamming
+from inference.gibbs import fit_bphmm
+from inference.result import BPHMMResult
+from inference.segmentation import normalised_hamming
 from models.bphmm import BPHMMConfig
 from tests.problems import six_state_data
 
@@ -62,7 +64,8 @@ def test_plug_in_hmm_and_log_predictive_match_a_numpy_reference(fit):
     """One draw (the point): the plug-in transitions from the pooled counts by hand, and the
     predictive density by a log-space forward recursion."""
     res, y, _ = fit
-    draws = fitted.predictive_draws(res, max_draws=1)
+    draws = fitted.predictive_draws(res.samples, res.config, res.mask, res._point(),
+                                    max_draws=1)
     z = res.samples["states"].reshape((-1,) + res.samples["states"].shape[2:])[res._point()]
     z = z.astype(int)
     on = np.zeros(12, bool)
@@ -98,7 +101,8 @@ def test_plug_in_hmm_and_log_predictive_match_a_numpy_reference(fit):
 def test_log_predictive_averages_draws_with_a_standard_error(fit):
     res, y, _ = fit
     lp = res.log_predictive(y[:, TRAIN:], max_draws=40)
-    draws = fitted.predictive_draws(res, max_draws=40)
+    draws = fitted.predictive_draws(res.samples, res.config, res.mask, res._point(),
+                                    max_draws=40)
     assert draws.active.shape[0] == 40
     assert np.all(np.isfinite(lp.per_sequence)) and np.all(lp.se >= 0)
     np.testing.assert_allclose(lp.total, lp.per_sequence.sum(), rtol=1e-5)
@@ -183,7 +187,7 @@ def test_save_load_in_another_process_decodes_the_same(fit, tmp_path):
     want = res.decode(held)
     code = textwrap.dedent(f"""
         import numpy as np
-        from inference.gibbs import BPHMMResult
+        from inference.result import BPHMMResult
         fit = BPHMMResult.load({str(path)!r})
         dec = fit.decode(np.load({str(tmp_path / 'held.npy')!r}))
         np.save({str(tmp_path / 'states.npy')!r}, dec.states)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from inference import sweep as sweep_module
-from inference.gibbs import BPHMMGibbs, fit_bphmm, normalised_hamming, relabel_first_appearance
+from inference.gibbs import BPHMMGibbs, fit_bphmm
+from inference.segmentation import normalised_hamming, relabel_first_appearance
 from models import emissions as em
 from models.bphmm import BPHMMConfig, FeatureMarkovChain
 from tests.problems import TINY, six_state_data, tiny_data
@@ -107,7 +108,7 @@ def test_normalised_hamming():
 
 
 def test_num_states_above_counts_observed_frames_per_draw():
-    from inference.gibbs import BPHMMResult
+    from inference.result import BPHMMResult
 
     # 2 chains x 1 draw, 2 sequences x 10 frames; the last frame of sequence 1 is masked.
     states = np.zeros((2, 1, 2, 10), np.int8)
@@ -305,8 +306,9 @@ def test_point_estimate_comes_from_the_best_chain():
     draw; the collapsed posterior ranks chain 0 first, and its draws give the point."""
     from scipy import stats as st
 
+    from inference import collapsed
     from inference import sweep as sw
-    from inference.gibbs import BPHMMResult
+    from inference.result import BPHMMResult
 
     rng = np.random.default_rng(0)
     truth = np.repeat(np.arange(4) % 2, 50)[None].repeat(2, 0).astype(np.int32)  # [2, 200]
@@ -335,7 +337,7 @@ def test_point_estimate_comes_from_the_best_chain():
     shape, rate = config.stickiness_prior
 
     def direct(k):
-        return (sum(float(v) for v in sw.collapsed_log_posterior(
+        return (sum(float(v) for v in collapsed.collapsed_log_posterior(
             jnp.asarray(bad_f), jnp.zeros((2, 200), jnp.int32), data, fam, prior,
             config.transition_concentration, k, config.ibp_mass))
             + st.gamma.logpdf(k, shape, scale=1 / rate))

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from inference import collapsed
 from inference import sweep as g
 
 P_FLOOR = 1e-4  # p-value floor of the goodness-of-fit tests
@@ -286,12 +287,12 @@ def test_hyper_mh_leaves_grid_conditional_invariant(which):
     gamma0, kappa0 = 1.2, 4.0
     f = jnp.asarray([[True, True, True], [True, False, True]])
     z = jnp.asarray(np.stack([np.repeat(rng.choice([0, 2], 6), 4), np.repeat([0, 2, 0], 8)]))
-    counts = g.transition_counts(z, jnp.ones(z.shape, bool), num_feat, jnp.float32)
+    counts = collapsed.transition_counts(z, jnp.ones(z.shape, bool), num_feat, jnp.float32)
     prior = (1.0, 0.2) if which == "stickiness" else (1.5, 1.0)
 
     def log_target(x):
         args = (gamma0, x) if which == "stickiness" else (x, kappa0)
-        return jnp.sum(g.transition_log_marginal(counts, f, *args))
+        return jnp.sum(collapsed.transition_log_marginal(counts, f, *args))
 
     grid = np.linspace(1e-3, 60.0 if which == "stickiness" else 15.0, 20001)
     lt = np.asarray(jax.vmap(log_target)(jnp.asarray(grid, jnp.float32)), float)
@@ -314,6 +315,6 @@ def test_hyper_mh_leaves_grid_conditional_invariant(which):
 def test_transition_counts_respect_extent():
     z = jnp.asarray([[0, 0, 1, 1, 2], [2, 1, 1, 0, 0]])
     extent = jnp.asarray([[True] * 5, [True, True, True, False, False]])
-    n = np.asarray(g.transition_counts(z, extent, 3, jnp.float32))
+    n = np.asarray(collapsed.transition_counts(z, extent, 3, jnp.float32))
     assert n[0].sum() == 4 and n[0, 0, 0] == 1 and n[0, 0, 1] == 1 and n[0, 1, 2] == 1
     assert n[1].sum() == 2 and n[1, 2, 1] == 1 and n[1, 1, 1] == 1

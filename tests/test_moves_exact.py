@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from scipy import integrate, special, stats
 
+from inference import collapsed
 from inference import split_merge as sm
 from inference import sweep as sw
 from models.bphmm import BPHMMConfig
@@ -337,7 +338,7 @@ def collapsed_log_target(f, z, y, mask, config, hyper, beta=None):
 
 @pytest.mark.parametrize("emission", ["gaussian", "ar", "gaussian_offsets"])
 def test_collapsed_log_posterior_matches_brute_force(x64, emission):
-    # sweep.collapsed_log_posterior (which ranks chains for BPHMMResult.segmentation) is the
+    # collapsed.collapsed_log_posterior (which ranks chains for BPHMMResult.segmentation) is the
     # brute-force log p(y, F, z | hyperparameters) at every (F, z) of the problem: normalised,
     # so draws at different hyperparameters compare.
     y, mask, config, hyper = sm_problem(emission)
@@ -347,7 +348,7 @@ def test_collapsed_log_posterior_matches_brute_force(x64, emission):
     prior = fam.prior(data, config.num_features)
     h = [jnp.asarray(hyper[k], jnp.float64) for k in ("gamma", "kappa", "ibp_mass")]
     ours = np.asarray(jax.jit(jax.vmap(
-        lambda f, z: sum(sw.collapsed_log_posterior(f, z, data, fam, prior, *h))))(
+        lambda f, z: sum(collapsed.collapsed_log_posterior(f, z, data, fam, prior, *h))))(
         jnp.asarray(fs), jnp.asarray(zs)))
     ref = np.array([collapsed_log_target(f, z, y, mask, config, hyper) for f, z in zip(fs, zs)])
     assert np.ptp(ref) > 10.0  # the states differ
@@ -367,7 +368,7 @@ def test_tempered_collapsed_log_posterior_matches_brute_force(x64, emission):
     hot = fam.with_temperature(jnp.asarray(beta))
     h = [jnp.asarray(hyper[k], jnp.float64) for k in ("gamma", "kappa", "ibp_mass")]
     ours = np.asarray(jax.jit(jax.vmap(
-        lambda f, z: sum(sw.collapsed_log_posterior(f, z, data, hot, prior, *h))))(
+        lambda f, z: sum(collapsed.collapsed_log_posterior(f, z, data, hot, prior, *h))))(
         jnp.asarray(fs), jnp.asarray(zs)))
     ref = np.array([collapsed_log_target(f, z, y, mask, config, hyper, beta)
                     for f, z in zip(fs, zs)])

@@ -1,5 +1,5 @@
 """The pipeline's block averaging (`block_frames`): what the sampler sees, and the expansion of
-its segmentation back to frames (`experiments.pipeline.fit_states`), with a stand-in sampler."""
+its segmentation back to frames (`inference.pipeline.fit_states`), with a stand-in sampler."""
 
 from types import SimpleNamespace
 
@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 import inference.gibbs
-from experiments import pipeline
+from experiments import pipeline as pipeline_cli
+from experiments.pipeline_plots import mcmc_diagnostics
+from inference import pipeline
 
 
 def _fake_sampler(monkeypatch, block_labels):
@@ -131,7 +133,7 @@ def test_block_frames_setting_and_option_are_validated():
     with pytest.raises(TypeError, match="block_frames must be an integer"):
         pipeline.scale_settings("tiny", 2.5)
     with pytest.raises(ValueError, match="block_frames must be >= 1"):
-        pipeline.main(["--scale", "tiny", "--block-frames", "0"])
+        pipeline_cli.main(["--scale", "tiny", "--block-frames", "0"])
 
 
 def test_mcmc_diagnostics_plots_statistics_the_chains_hold_constant():
@@ -153,7 +155,7 @@ def test_mcmc_diagnostics_plots_statistics_the_chains_hold_constant():
     fit = SimpleNamespace(idata=az.from_dict(sample_stats=stats),
                           diagnostics={"rhat": dict.fromkeys(stats, 1.0),
                                        "ess_bulk": dict.fromkeys(stats, 10.0)})
-    fig, _ = pipeline.mcmc_diagnostics(fit)
+    fig, _ = mcmc_diagnostics(fit)
     texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     assert "num_active_states = 11 in every draw of every chain" in texts
     plt.close(fig)

@@ -6,7 +6,9 @@ import jax
 import numpy as np
 import pytest
 
+import inference.pipeline.recordings as recordings_stage
 from experiments import pipeline
+from inference.pipeline import SCALE_SETTINGS, learn_pomdp
 from models import driving
 from models.pomdp import from_cassandra
 from models.recordings import make_recordings, save_recordings
@@ -15,7 +17,7 @@ SKIPPED = {"hamming", "V_f_true", "V_g_true", "true_T_E_comparison"}
 
 
 def _recording(path, *, with_action=True):
-    s = pipeline.SCALE_SETTINGS["tiny"]
+    s = SCALE_SETTINGS["tiny"]
     na = len(driving.ACTIONS)
     demos = driving.demonstrations(jax.random.PRNGKey(3), driving.TestbedConfig(),
                                    s["num_sequences"], s["num_frames"],
@@ -31,7 +33,7 @@ def data_run(tmp_path_factory):
     """One tiny run with a rewards file; keeps the fit so other tests can skip refitting."""
     tmp = tmp_path_factory.mktemp("pipeline_data")
     data = _recording(tmp / "session.npz")
-    real, fitted = pipeline.fit_states, {}
+    real, fitted = recordings_stage.fit_states, {}
 
     def keep(*args, **kwargs):
         fitted["states"] = real(*args, **kwargs)
@@ -39,7 +41,7 @@ def data_run(tmp_path_factory):
 
     probe = tmp / "probe"
     monkeypatch = pytest.MonkeyPatch()
-    monkeypatch.setattr(pipeline, "fit_states", keep)
+    monkeypatch.setattr(recordings_stage, "fit_states", keep)
     try:
         # First pass without --rewards only to learn the state names; it stops with the error
         # asking for a rewards file (the names state<k> are not the testbed's).
@@ -55,7 +57,7 @@ def data_run(tmp_path_factory):
         for name in labels.values()}}))
     out = tmp / "out"
     monkeypatch = pytest.MonkeyPatch()
-    monkeypatch.setattr(pipeline, "fit_states", lambda *a, **k: fitted["states"])
+    monkeypatch.setattr(recordings_stage, "fit_states", lambda *a, **k: fitted["states"])
     try:
         pipeline.main(["--data", str(data), "--rewards", str(rewards), "--scale", "tiny",
                        "--out-dir", str(out)])
@@ -66,7 +68,7 @@ def data_run(tmp_path_factory):
 
 @pytest.fixture
 def refit_free(monkeypatch, data_run):
-    monkeypatch.setattr(pipeline, "fit_states", lambda *a, **k: data_run["fitted"])
+    monkeypatch.setattr(recordings_stage, "fit_states", lambda *a, **k: data_run["fitted"])
     return data_run
 
 
@@ -165,3 +167,33 @@ def test_labels_naming_an_unknown_state_is_the_existing_error(refit_free, tmp_pa
 def test_data_options_need_data(tmp_path):
     with pytest.raises(SystemExit, match="--rewards needs --data"):
         pipeline.main(["--rewards", str(tmp_path / "r.json"), "--scale", "tiny"])
+
+
+def test_library_entry_point_takes_arrays_and_writes_nothing(refit_free, tmp_path, monkeypatch):
+    """`learn_pomdp` on in-memory recordings and a rewards table: the same report as the
+    command line's, the POMDP returned, no file written anywhere."""
+    from models.recordings import load_recordings
+
+    monkeypatch.chdir(tmp_path)
+    rec = load_recordings(refit_free["data"], nan_policy="mask")
+    rewards = json.loads((refit_free["tmp"] / "rewards.json").read_text())
+    report, pomdp, extras = learn_pomdp(rec, rewards, scale="tiny")
+    assert list(tmp_path.iterdir()) == []
+    cli = json.loads((refit_free["out"] / "pipeline_data.json").read_text())
+    assert report["data"] == "in-memory recordings" and report["reward_source"] == "given rewards"
+    for key in ("V_f_learned_model", "V_learned_model_upper", "num_transitions",
+                "median_visits", "decoded_epochs"):
+        assert report[key] == cli[key], key
+    assert pomdp.num_states == report["pomdp"]["num_states"]
+    assert extras["labels_file"]["labels"] == refit_free["labels"]
+
+
+def test_library_names_a_bad_in_memory_recording(tmp_path):
+    from models.recordings import make_recordings
+
+    y = np.zeros((1, 5, 2))
+    y[0, 3, 1] = np.inf
+    rec = make_recordings(y, lane=np.zeros((1, 5), int), front=np.zeros((1, 5), int),
+                          action=np.zeros((1, 5), int))
+    with pytest.raises(ValueError, match="in-memory recordings: sequence 0, frame 3"):
+        learn_pomdp(rec, scale="tiny")

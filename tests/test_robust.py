@@ -8,7 +8,7 @@ import pytest
 from scipy.optimize import linprog
 
 from inference.planning import optimal_policy
-from inference.robust import (
+from inference.planning.robust import (
     PolicyGraph,
     interval_extreme,
     optimistic_value_bound,

@@ -392,7 +392,7 @@ def test_a_behaviour_at_personal_postures_stays_one_feature(offset_fit):
     """Without offsets these data get a feature per (behaviour, sequence) or so (measured once,
     same fit without sequence_effects: 10 states, Hamming 0.625); with them the three
     behaviours are three features."""
-    from inference.gibbs import normalised_hamming
+    from inference.segmentation import normalised_hamming
 
     fit, y, z = offset_fit
     assert normalised_hamming(z, fit.segmentation) <= 0.02
@@ -412,7 +412,7 @@ def test_offset_fit_gives_arviz_its_sites_and_scores_with_the_offsets(offset_fit
     blocks = fit.pointwise_log_likelihood(block_frames=100)
     np.testing.assert_allclose(blocks.sum(-1), fit.stats["log_likelihood"], rtol=1e-4)
     # A new demonstrator (offsets unknown) decodes in the training labels.
-    from inference.gibbs import normalised_hamming
+    from inference.segmentation import normalised_hamming
 
     y_new, z_new = shifted_demonstrations(seed=5, num_seq=2)
     assert normalised_hamming(z_new, fit.decode(y_new).states) <= 0.05

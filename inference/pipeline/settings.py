@@ -1,0 +1,113 @@
+"""The pipeline's settings: the scale presets, the confidence level, the epoch rule, the
+planner's search caps and the certificate's assumptions."""
+
+from __future__ import annotations
+
+import time
+
+SCALES = ("tiny", "default", "paper")
+
+STAGES = (
+    {"title": "Demonstrations (markers, lane, front vehicle, robot action)",
+     "function": "models.driving.demonstrations", "output": "y[N,T,9], mask[N,T]"},
+    {"title": "State discovery: BP-HMM, Gibbs under numpyro MCMC",
+     "function": "inference.gibbs.fit_bphmm", "output": "number of states, theta_z, segmentation"},
+    {"title": "Labelling learned states (Hungarian / editable mapping file)",
+     "function": "inference.segmentation.label_states", "output": "state -> behaviour"},
+    {"title": "Observation function: ML rule + Monte Carlo",
+     "function": "inference.observation.observation_matrix", "output": "E(o|s) with intervals"},
+    {"title": "Transitions on S_D x S_R x S_E with actions",
+     "function": "inference.pac.count_transitions", "output": "T_hat(s'|s,a), visits"},
+    {"title": "Problem 1: PAC report",
+     "function": "inference.pac.certified_epsilon",
+     "output": "certified eps at delta, samples missing"},
+    {"title": "Finite-horizon planning on the learned model",
+     "function": "inference.planning.optimal_policy", "output": "policy f (policy graph)"},
+    {"title": "Evaluation on the true model + robust certificate",
+     "function": "inference.planning.robust.robust_policy_value",
+     "output": "V^f_M, V^g_M, loss, bounds"},
+)
+
+SCALE_SETTINGS = {
+    # emission family (VAR order, used only by "ar"), frames per block averaged before the fit,
+    # the concentration of the drivers' offsets (BPHMMConfig.sequence_effects), sequences x
+    # frames, truncation, sweeps, chains (over-dispersed starts), MC draws per state, logged
+    # epochs, horizon, labelled calibration frames per behaviour (held poses) and annotated
+    # epochs. Gaussian emissions on 12-frame block averages (10 Hz, as the published BP-AR-HMM
+    # motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al. 2012), with sequence
+    # offsets of the means (recordings of different people) and two re-splits a sweep; the
+    # measurements behind each choice are in docs/scale_settings.md.
+    "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                 num_sequences=2,
+                 num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
+                 num_chains=2, mc_samples=20_000, truth_samples=20_000, num_epochs=3000,
+                 horizon=3, num_beliefs=32, calibration_frames=2000, calibration_epochs=500),
+    "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                    num_sequences=4, num_resplits=2,
+                    num_frames=14000, num_features=30, num_warmup=300, num_samples=300,
+                    num_chains=4, mc_samples=10**6, truth_samples=200_000, num_epochs=40_000,
+                    horizon=8, num_beliefs=128, calibration_frames=5000,
+                    calibration_epochs=2000),
+    "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+                  num_sequences=4, num_resplits=2,
+                  num_frames=14000, num_features=30, num_warmup=2000, num_samples=2000,
+                  num_chains=4, mc_samples=10**6, truth_samples=10**6, num_epochs=200_000,
+                  horizon=20, num_beliefs=256, calibration_frames=20000,
+                  calibration_epochs=10000),
+}
+
+
+DELTA = 0.95  # confidence level (the paper's convention)
+
+
+# Epochs are decoded by the pose held at their end (decode_epochs rule "end"): with 0.4 s of
+# travel in a 0.5 s epoch, summing a switch epoch's frames decodes the previous pose (measured
+# on the testbed with the oracle decoder: 6.7-9.4% of epochs wrong, 36-41% at switches; "end":
+# 0.4-3.5%).
+EPOCH_RULE = "end"
+
+
+# The bound-guided belief search, capped: with the realistic profile's observation noise the
+# search on the 60-state true model ran past 9 minutes at the planner's defaults (2048
+# beliefs, 30 rounds); the gap left is reported (V_g bounds, planner_gap).
+PLAN_SEARCH = {"max_beliefs": 512, "search_rounds": 8}
+
+
+CERTIFICATE_ASSUMPTIONS = (
+    "A1: the true states form a controlled Markov chain; actions depend on the past only",
+    "A2: given the states, decoding errors at different epochs are independent, at most as "
+    "likely as in calibration; missing frames do not depend on the states; the decoder is "
+    "fixed (adapted to the driver) by annotated epochs before those that bound its errors",
+    "A3: the robot's observation depends only on the state entered, with the calibration "
+    "frames' law",
+    "A4: the labels (learned state -> behaviour) are fixed before the log",
+)
+
+
+def check_scale(scale: str) -> str:
+    """`scale` if it names a preset of `SCALE_SETTINGS`, else a ValueError naming the choices."""
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    return scale
+
+
+def check_block_frames(block_frames) -> int:
+    """`block_frames` as an int >= 1 (the argument named in the error)."""
+    from models.validation import check_int
+
+    return check_int("block_frames", block_frames, 1)
+
+
+def scale_settings(scale: str, block_frames: int | None = None) -> dict:
+    """A copy of `SCALE_SETTINGS[scale]`, with `block_frames` replaced when given."""
+    s = dict(SCALE_SETTINGS[check_scale(scale)])
+    if block_frames is not None:
+        s["block_frames"] = check_block_frames(block_frames)
+    return s
+
+
+def report_stage(name: str, t0: list) -> None:
+    """Print a stage's progress line with the seconds since the last one (`t0[0]`, reset)."""
+    now = time.perf_counter()
+    print(f"  pipeline: {name} (+{now - t0[0]:.1f} s)", flush=True)
+    t0[0] = now
