@@ -1,17 +1,17 @@
-"""Rewrite the README's benchmark table from the benchmarks' result files.
+"""Rewrite the benchmark table of docs/benchmarks.md from the benchmarks' result files.
 
-    python -m benchmarks.readme_table [--readme README.md] [--results-dir benchmarks/results]
-                                      [--allow-quick] [--check]
+    python -m benchmarks.readme_table [--readme docs/benchmarks.md]
+                                      [--results-dir benchmarks/results] [--allow-quick] [--check]
 
 `make bench` runs every `benchmarks/bench_*.py`, each of which writes
 `benchmarks/results/<name>.json` (`benchmarks/common.py` documents the format), then this
-script. It replaces everything between the README's `<!-- bench:start -->` and
+script. It replaces everything between the page's `<!-- bench:start -->` and
 `<!-- bench:end -->` lines (and nothing else) with one table row per result row: the figure,
 our number, the baselines measured in the same run (or quoted, and then marked so), the ratios
 baseline / ours, the target and whether it is met, followed by the command and date of each
 result file. A missing or invalid result file, or one from a `--quick` run (unless
-`--allow-quick`), is an error naming the file; the README is then left as it was. `--check`
-writes nothing and fails when the README's table is not what the results give.
+`--allow-quick`), is an error naming the file; the page is then left as it was. `--check`
+writes nothing and fails when the page's table is not what the results give.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from pathlib import Path
 from benchmarks.common import RESULTS, SCHEMA
 from experiments.common import write_text
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+README = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"  # the page
 START = "<!-- bench:start -->"
 END = "<!-- bench:end -->"
 

@@ -1,10 +1,12 @@
-"""Rewrite the README's results table from the figures' JSON (run by `make reproduce`).
+"""Rewrite the README's headline table and docs/results.md's full results table from the
+figures' JSON (run by `make reproduce`).
 
-    python -m experiments.readme_results [--figures figures/] [--readme README.md]
+    python -m experiments.readme_results [--figures figures/]
 
-The table lies between `<!-- results:start -->` and `<!-- results:end -->`; nothing else in
-the README changes. Every number comes from `pipeline.json`, `mcmc_diagnostics.json` and
-`certificate_coverage.json` of one run, so the table cannot drift from the figures.
+A page's tables lie between `<!-- headline:start -->` and `<!-- headline:end -->` (the
+README's few rows) and between `<!-- results:start -->` and `<!-- results:end -->` (every
+row); nothing else changes. Every number comes from `pipeline.json`, `mcmc_diagnostics.json`
+and `certificate_coverage.json` of one run, so the tables cannot drift from the figures.
 """
 
 from __future__ import annotations
@@ -16,6 +18,9 @@ from pathlib import Path
 from experiments.common import FIGURES, write_text
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
+HEADLINE_START, HEADLINE_END = "<!-- headline:start -->", "<!-- headline:end -->"
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = (ROOT / "README.md", ROOT / "docs" / "results.md")
 SOURCES = ("pipeline", "mcmc_diagnostics", "certificate_coverage")
 
 
@@ -102,24 +107,59 @@ def table(data: dict) -> str:
     return "\n".join(lines)
 
 
-def rewrite(readme: Path, figures: Path = FIGURES) -> Path:
-    """Replace the README's results section by the table of `figures`' JSON (atomically)."""
-    readme = Path(readme)
-    text = readme.read_text()
-    if text.count(START) != 1 or text.count(END) != 1 or text.index(START) > text.index(END):
-        raise ValueError(f"{readme}: needs exactly one {START} ... {END} pair, in that order")
-    head, rest = text.split(START)
-    _, tail = rest.split(END)
-    return write_text(readme, f"{head}{START}\n{table(_load(figures))}\n{END}{tail}")
+def headline(data: dict) -> str:
+    """The README's few rows: what was learned, the plan's value against the optimum, and what
+    the certificate says without the truth."""
+    p = data["pipeline"]
+    cert = p["certificate"]
+    rows = [
+        ("human states learned / true behaviours",
+         f"{p['learned_num_states']} / {p['true_num_states']} (Hamming {p['hamming']:.3f})"),
+        ("value of the planned policy on the true model, V^f", f"**{p['V_f_true']:.3f}**"),
+        ("value of the optimal policy, V^g (planner's bounds)",
+         _interval(p["V_g_true_lower"], p["V_g_true_upper"])),
+        (f"certificate for V^f at confidence {cert['confidence']:.2f}, without the truth",
+         f"{_interval(cert['value_lower'], cert['value_upper'])}; loss bound "
+         f"{cert['loss_bound']:.2f} (true loss {p['loss_upper']:.3f})"),
+        ("paper's Theorem 2 inverted at the same log",
+         f"eps = {float(p['certified_epsilon_paper_theorem2']):.4g}"),
+    ]
+    lines = ["| quantity | value |", "|---|---|"]
+    lines += [f"| {name} | {value} |" for name, value in rows]
+    return "\n".join(lines)
+
+
+def _replace(text: str, start: str, end: str, body: str, path: Path) -> str:
+    if text.count(start) != 1 or text.count(end) != 1 or text.index(start) > text.index(end):
+        raise ValueError(f"{path}: needs exactly one {start} ... {end} pair, in that order")
+    head, rest = text.split(start)
+    _, tail = rest.split(end)
+    return f"{head}{start}\n{body}\n{end}{tail}"
+
+
+def rewrite(page: Path, figures: Path = FIGURES) -> Path:
+    """Replace the tables of `page` (its headline and / or full results table) by those of
+    `figures`' JSON (atomically)."""
+    page = Path(page)
+    text = page.read_text()
+    marks = [(HEADLINE_START, HEADLINE_END, headline), (START, END, table)]
+    present = [m for m in marks if m[0] in text or m[1] in text]
+    if not present:
+        raise ValueError(f"{page}: needs exactly one {START} ... {END} pair (or "
+                         f"{HEADLINE_START} ... {HEADLINE_END}), in that order")
+    data = _load(figures)
+    for start, end, render in present:
+        text = _replace(text, start, end, render(data), page)
+    return write_text(page, text)
 
 
 def main(argv=None):
-    root = Path(__file__).resolve().parent.parent
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--figures", type=Path, default=FIGURES)
-    parser.add_argument("--readme", type=Path, default=root / "README.md")
+    parser.add_argument("--pages", type=Path, nargs="+", default=list(PAGES))
     args = parser.parse_args(argv)
-    print(f"rewrote the results table of {rewrite(args.readme, args.figures)}")
+    for page in args.pages:
+        print(f"rewrote the results tables of {rewrite(page, args.figures)}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
-"""The README's benchmark table is generated from benchmarks/results/*.json
-(benchmarks/readme_table.py): fake result files on a temporary copy of the README."""
+"""The benchmark table of docs/benchmarks.md is generated from benchmarks/results/*.json
+(benchmarks/readme_table.py): fake result files on a temporary copy of the page."""
 
 import json
 import shutil
@@ -29,9 +29,10 @@ def _fake_result(name, quick=False, **row_overrides):
 
 @pytest.fixture
 def fake(tmp_path):
-    """A temporary README copy and a results directory with one fake file per benchmark."""
-    readme = tmp_path / "README.md"
-    shutil.copy(ROOT / "README.md", readme)
+    """A temporary copy of the benchmarks page (docs/benchmarks.md) and a results directory
+    with one fake file per benchmark."""
+    readme = tmp_path / "benchmarks.md"
+    shutil.copy(ROOT / "docs" / "benchmarks.md", readme)
     results = tmp_path / "results"
     results.mkdir()
     for name in EXPECTED:
@@ -113,7 +114,7 @@ def test_bad_results_name_the_file_and_leave_the_readme(fake, problem, match):
 def test_readme_markers_are_checked(fake, tmp_path):
     readme, results = fake
     readme.write_text(readme.read_text().replace(END, ""))
-    with pytest.raises(ResultsError, match=r"README\.md: needs exactly one"):
+    with pytest.raises(ResultsError, match=r"benchmarks\.md: needs exactly one"):
         readme_table.update_readme(readme, results)
 
 

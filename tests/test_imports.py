@@ -105,3 +105,10 @@ def test_library_does_not_import_scripts():
     bad = {name: sorted(d for d in deps if d.split(".")[0] in ("experiments", "benchmarks"))
            for name, deps in graph.items() if name.split(".")[0] in ("models", "inference")}
     assert {k: v for k, v in bad.items() if v} == {}
+
+
+def test_models_do_not_import_inference():
+    graph = _graph()
+    bad = {name: sorted(d for d in deps if not d.startswith("models"))
+           for name, deps in graph.items() if name.startswith("models")}
+    assert {k: v for k, v in bad.items() if v} == {}

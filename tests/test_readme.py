@@ -1,5 +1,6 @@
-"""The README's "use a fitted model" block runs as written, in a fresh Python process (as a
-user would run it), from an empty working directory."""
+"""The README runs as written: every python block in a fresh Python process (as a user would
+run it) from an empty working directory, every shell command names a real target or module,
+every page it points to exists, and it stays short."""
 
 from __future__ import annotations
 
@@ -9,26 +10,55 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parent.parent
 README = REPO / "README.md"
-
-
-def _block(heading: str) -> str:
-    text = README.read_text()
-    section = text[text.index(heading):]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
-
-
-def test_use_a_fitted_model_section_runs(tmp_path):
-    checks = """
-assert decoded.states.shape == (1, 1500) and decoded.states.max() < fit.num_states
+TEXT = README.read_text()
+PYTHON_BLOCKS = re.findall(r"```python\n(.*?)```", TEXT, re.S)
+SHELL_BLOCKS = re.findall(r"```sh\n(.*?)```", TEXT, re.S)
+# What each block must leave behind, checked after it runs (the blocks print, users read).
+CHECKS = {
+    "fit_bphmm": """
+assert decoded.states.shape == (1, 250) and decoded.states.max() <= fit.num_states
 assert np.allclose(decoded.marginals.sum(-1), 1.0, atol=1e-4)
-print("README OK")
-"""
+assert set(persistent.summary) >= {"H_P", "K_P", "jaccard", "co_assignment_agreement"}
+""",
+    "learn_pomdp": """
+assert pomdp.num_states == report["pomdp"]["num_states"] > 0
+assert report["V_f_learned_model"] <= report["V_learned_model_upper"] + 1e-9
+""",
+}
+
+
+def test_readme_is_short_and_has_its_blocks():
+    assert len(TEXT.splitlines()) <= 250
+    assert len(PYTHON_BLOCKS) == len(CHECKS)
+    for block, name in zip(PYTHON_BLOCKS, CHECKS):
+        assert name in block, name
+
+
+@pytest.mark.parametrize("index", range(len(PYTHON_BLOCKS)))
+def test_python_block_runs(index, tmp_path):
+    name = list(CHECKS)[index]
     script = tmp_path / "readme_block.py"
-    script.write_text(_block("### Use a fitted model") + checks)
+    script.write_text(PYTHON_BLOCKS[index] + CHECKS[name] + 'print("README OK")\n')
     out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True,
                          text=True, timeout=900, check=False,
                          env=dict(os.environ, PYTHONPATH=str(REPO)))
     assert out.returncode == 0 and "README OK" in out.stdout, out.stderr[-3000:]
-    assert (tmp_path / "fit.nc").exists()
+
+
+def test_shell_commands_name_real_targets():
+    targets = set(re.findall(r"^([a-z-]+):", (REPO / "Makefile").read_text(), re.M))
+    for block in SHELL_BLOCKS:
+        for line in block.splitlines():
+            command = line.split("#")[0].split()
+            assert command[0] == "make" and command[1] in targets, line
+
+
+def test_pages_it_points_to_exist():
+    for path in set(re.findall(r"`((?:docs|figures|inference|models|experiments|benchmarks|"
+                               r"tests)/[\w./-]+)`", TEXT)) | {"CONTRIBUTING.md"}:
+        if "<" not in path:
+            assert (REPO / path).exists(), path

@@ -44,7 +44,8 @@ def parse_rewards(table: Any, behaviours, num_actions: int, *, source: str = "re
 
     "clear" is the reward of each action when no vehicle is in front (front = 0), "front" when
     one is (front = 1). Every name of `behaviours` must be given, with `num_actions` finite
-    numbers per list. Returns {name: float64 array [2, num_actions]} (row = front). `source`
+    numbers per list, unless the table has a ``"default"`` entry (same form) for the names it
+    does not list. Returns {name: float64 array [2, num_actions]} (row = front). `source`
     names the table in errors (a file's path).
     """
     if not isinstance(table, dict) or not isinstance(table.get("behaviours"), dict):
@@ -52,9 +53,9 @@ def parse_rewards(table: Any, behaviours, num_actions: int, *, source: str = "re
                          f'{{"behaviours": {{"name": {{"clear": [...], "front": [...]}}}}}}')
     rewards = {}
     for name in behaviours:
-        entry = table["behaviours"].get(name)
+        entry = table["behaviours"].get(name, table.get("default"))
         if not isinstance(entry, dict):
-            raise ValueError(f"{source}: no rewards for behaviour {name!r}")
+            raise ValueError(f"{source}: no rewards for behaviour {name!r} (and no 'default')")
         rows = []
         for key in ("clear", "front"):
             row = np.asarray(entry.get(key, []), dtype=np.float64)
