@@ -152,6 +152,10 @@ def main(argv=None):
         straight = (np.asarray(demos.behaviour) == driving.STRAIGHT) & demos.mask
         posture = np.stack([y[i][straight[i]].mean(0) for i in range(y.shape[0])])
         y = np.where(demos.mask[..., None], y - (posture - posture.mean(0))[:, None], 0.0)
+    # c as the pipeline chooses it, from the data, unless --set gives it.
+    if "sequence_effects" in s["sampler"]:
+        s["sequence_effects"] = s["sampler"]["sequence_effects"]
+    s, _ = pipeline.select_sequence_effects(jax.random.fold_in(k_fit, 1), y, demos.mask, s)
     fit, bp_config, *_ = pipeline.fit_states(k_fit, y, demos.mask, s, config.epoch_frames)
     block = s["block_frames"]
     mask = np.asarray(fit.mask)

@@ -71,6 +71,8 @@ def main(argv=None):
                                        s["num_frames"])
         y, standardiser = standardise(demos.y, demos.mask)
         y = np.where(demos.mask[..., None], y, 0.0)
+        s, _ = pipeline.select_sequence_effects(jax.random.fold_in(run_keys["fit"], 1), y,
+                                                demos.mask, s)
         fit, bp_config, seg, num_ids, _, persistent = pipeline.fit_states(
             run_keys["fit"], y, demos.mask, s, config.epoch_frames)
         labels = testbed.hungarian_labels(seg, persistent, num_ids, demos.behaviour,

@@ -58,6 +58,7 @@ from inference.pipeline import (
     PLAN_SEARCH,
     MissingRewardsError,
     certify_stage,
+    fit_convergence,
     fit_states,
     label_confusion,
     learn_pomdp,
@@ -68,6 +69,7 @@ from inference.pipeline import (
     pac_stage,
     report_stage,
     scale_settings,
+    select_sequence_effects,
     session_stage,
 )
 from inference.pipeline.testbed import (
@@ -105,8 +107,12 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     y = np.where(demos.mask[..., None], y, 0.0)
     report_stage("demonstrations generated", t0)
 
+    # The offsets' concentration from the data (its own key: the fit's draws do not change).
+    s, selection = select_sequence_effects(jax.random.fold_in(keys["fit"], 1), y, demos.mask, s)
+    report_stage(f"sequence_effects = {s['sequence_effects']} ({selection['method']})", t0)
     fit, bp_config, segmentation, num_ids, dwell, persistent = fit_states(
         keys["fit"], y, demos.mask, s, config.epoch_frames)
+    convergence, persistent_diag = fit_convergence(fit, s, config.epoch_frames)
     K_all, K = int(fit.num_states), len(persistent)
     hamming = normalised_hamming(demos.behaviour, segmentation, demos.mask)
     report_stage(f"BP-HMM: {K_all} states ({K} persistent), Hamming {hamming:.4f}", t0)
@@ -209,6 +215,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     report = {
         "scale": scale, "seed": seed, "horizon": H, "delta": DELTA, "reward_max": Rmax,
         "block_frames": s["block_frames"], "sequence_effects": s["sequence_effects"],
+        "sequence_effects_selection": selection,
+        "truncation_saturated": convergence["truncation"]["saturated"],
         "num_resplits": s.get("num_resplits", 0),
         "true_num_states": nb, "learned_num_states": K, "bphmm_num_states": K_all,
         "transient_states": {str(int(k)): {
@@ -290,7 +298,8 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     full_labels = np.full(num_ids, -1)
     full_labels[persistent] = labels
     extras = {"demos": demos, "segmentation": segmentation, "fit": fit, "labels": full_labels,
-              "counts": counts, "visits": estimate.visits}
+              "counts": counts, "visits": estimate.visits, "convergence": convergence,
+              "persistent_diagnostics": persistent_diag}
     return report, extras
 
 
@@ -347,7 +356,7 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         "hamming": report["hamming"], "hamming_per_sequence": per_seq,
         "num_states_posterior": report["num_states_posterior"], "labels": report["labels"],
     }, plot_segmentation(demos, seg, extras["labels"], BEHAVIOURS))
-    fig, diag = mcmc_diagnostics(fit)
+    fig, diag = mcmc_diagnostics(fit, extras["persistent_diagnostics"])
     save_outputs(out_dir, "mcmc_diagnostics", {
         "num_chains": int(fit.idata.posterior.sizes["chain"]),
         "num_draws": int(fit.idata.posterior.sizes["draw"]),
@@ -358,6 +367,9 @@ def run(*, scale: str = "default", seed: int = 0, out_dir: Path = FIGURES,
         # The point segmentation's chain, and why: each chain's mean collapsed log posterior.
         "point_from": fit.point_from, "point_chain": fit.point_chain,
         "chain_log_posterior_mean": fit.chain_log_posterior().mean(1).round(1).tolist(),
+        # What the POMDP uses: the persistent states over every chain's draws
+        # (inference.diagnostics); the statistics above count the transient states too.
+        **extras["convergence"],
     }, fig)
     save_outputs(out_dir, "pipeline", report, plot_report(report))
     print_table(report)

@@ -45,26 +45,34 @@ DIAGNOSTIC_STATS = ("num_active_states", "num_large_states", "obs_log_lik", "ham
                     "num_shared_features")
 
 
-def mcmc_diagnostics(fit):
+def mcmc_diagnostics(fit, persistent=None):
     """Trace and rank plots of the label-invariant statistics, their R-hat / ESS, and the
-    acceptance rate of each move (:attr:`inference.gibbs.BPHMMResult.diagnostics`)."""
+    acceptance rate of each move (:attr:`inference.result.BPHMMResult.diagnostics`); with
+    `persistent` (:class:`inference.diagnostics.PersistentDiagnostics`) first the rows of the
+    persistent states' statistics, H_P and K_P, which the POMDP is built on."""
     import arviz as az
     import matplotlib.pyplot as plt
 
-    names = list(DIAGNOSTIC_STATS)
-    stats = fit.idata.sample_stats
+    diag = fit.diagnostics
+    series = {n: np.asarray(fit.idata.sample_stats[n]) for n in DIAGNOSTIC_STATS}
+    titles = {n: (diag["rhat"][n], diag["ess_bulk"][n]) for n in DIAGNOSTIC_STATS}
+    if persistent is not None:
+        summary = persistent.summary
+        series = {"H_P": persistent.draws["H_P"], "K_P": persistent.draws["K_P"], **series}
+        titles.update({n: (summary[n]["rhat"], summary[n]["ess_bulk"]) for n in ("H_P", "K_P")})
+    names = list(series)
+    stats = az.from_dict(posterior=series).posterior
     # A statistic with one value in every draw of every chain (e.g. all chains on the same
     # segmentation: hamming_to_point = 0) has no density or ranks to plot: its trace is drawn
-    # by hand and its R-hat reported as NaN.
-    constant = [n for n in names if np.ptp(np.asarray(stats[n])) == 0]
+    # by hand.
+    constant = [n for n in names if np.ptp(series[n]) == 0]
     varying = [n for n in names if n not in constant]
-    diag = fit.diagnostics
     # One row per statistic: density and trace (arviz's trace plot), then its rank plot.
     fig, axes = plt.subplots(len(names), 3, figsize=(15, 2.6 * len(names)), squeeze=False)
     # Densities per chain, except for a float statistic that some chain holds constant (no
     # density to estimate there): its density is over all chains together.
     def chain_constant(n):
-        values = np.asarray(stats[n])
+        values = series[n]
         return not np.issubdtype(values.dtype, np.integer) and np.any(np.ptp(values, 1) == 0)
 
     for group, combined in (([n for n in varying if not chain_constant(n)], False),
@@ -78,17 +86,17 @@ def mcmc_diagnostics(fit):
                      ax=axes[[names.index(n) for n in varying], 2])
     for name in constant:
         i = names.index(name)
-        value = float(np.asarray(stats[name]).flat[0])
+        value = float(series[name].flat[0])
         axes[i, 0].text(0.5, 0.5, f"{name} = {value:g} in every draw of every chain",
                         ha="center", va="center", transform=axes[i, 0].transAxes)
         axes[i, 0].set_axis_off()
-        axes[i, 1].plot(np.asarray(stats[name]).T)
+        axes[i, 1].plot(series[name].T)
         axes[i, 1].set_xlabel("draw")
         axes[i, 2].set_axis_off()
     for ax, name in zip(axes[:, 0], names):
         if name in varying:
-            ax.set_title(f"{name}  (R-hat {diag['rhat'][name]:.3f}, "
-                         f"ESS {diag['ess_bulk'][name]:.0f})", fontsize=9)
+            rhat, ess = titles[name]
+            ax.set_title(f"{name}  (R-hat {float(rhat):.3f}, ESS {float(ess):.0f})", fontsize=9)
     fig.tight_layout()
     return fig, diag
 

@@ -16,6 +16,7 @@ import gc
 import os
 import pickle
 import tempfile
+import warnings
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -30,12 +31,13 @@ from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
 from inference import sweep as sw
-from inference.result import BPHMMResult, check_point_from
+from inference.result import LARGE_STATE_FRACTION, BPHMMResult, check_point_from
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
 from models.validation import check_int
 
 __all__ = [
     "BPHMMGibbs",
+    "TruncationWarning",
     "BPHMMState",
     "fit_bphmm",
 ]
@@ -73,10 +75,12 @@ class BPHMMGibbs(MCMCKernel):
     Args:
       config: the :class:`models.bphmm.BPHMMConfig` of the model (``config.moves`` selects the
         optional moves).
-      model: the NumPyro model (default :func:`models.bphmm.bphmm_model`), called as
-        ``model(y, mask, config=config)``. The kernel reads it: the prototype trace gives the
-        site names, shapes and initial prior draws, and ``log_joint`` is numpyro's
-        ``log_density`` of the model at the current values.
+      model: the NumPyro model, which must be :func:`models.bphmm.bphmm_model` (the sweep
+        is that model's Gibbs sampler; any other model is refused with a ValueError rather
+        than sampled by the wrong sweep). The kernel reads it, called as
+        ``model(y, mask, config=config)``: the prototype trace gives the site names, shapes
+        and initial prior draws, and ``log_joint`` is numpyro's ``log_density`` of the model
+        at the current values.
 
     ``MCMC.run(key, y, mask)`` passes the data. Initial state: the hyperparameters at the
     config's values (or ``init_params``), ``init_num_features`` features on for every sequence,
@@ -92,6 +96,11 @@ class BPHMMGibbs(MCMCKernel):
     def __init__(self, config: BPHMMConfig, model=bphmm_model):
         if not isinstance(config, BPHMMConfig):
             raise TypeError(f"config must be a BPHMMConfig, got {type(config).__name__}")
+        if model is not bphmm_model:
+            name = getattr(model, "__name__", repr(model))
+            raise ValueError(f"model: BPHMMGibbs samples models.bphmm.bphmm_model (its sweep "
+                             f"is that model's Gibbs sampler), got {name!r}; use numpyro's "
+                             f"own kernels (NUTS, DiscreteHMCGibbs) for other models")
         self.config = config
         self.model = model
         self._family = sw.EmissionFamily(config)
@@ -513,8 +522,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         mcmc = make_mcmc(num_warmup, num_samples, thinning)
         mcmc.run(key, y, mask, init_params=init_params)
         samples, stats = _collect(mcmc)
-        return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
-                           data=np.asarray(y), point_from=point_from)
+        return _warn_if_saturated(BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
+                                              data=np.asarray(y), point_from=point_from))
 
     total = num_warmup + num_samples
     every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
@@ -558,5 +567,22 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     if done < total:
         return None
     samples, stats = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *kept)
-    return BPHMMResult(mcmc, samples, stats, config, np.asarray(mask), data=np.asarray(y),
-                       point_from=point_from)
+    return _warn_if_saturated(BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
+                                          data=np.asarray(y), point_from=point_from))
+
+
+class TruncationWarning(UserWarning):
+    """The fit's large states fill the truncation: it is not a fit of the model asked for."""
+
+
+def _warn_if_saturated(result: BPHMMResult) -> BPHMMResult:
+    if result.truncation_saturated:
+        L = result.config.num_features
+        share = float(np.mean(result.num_large_states >= L - 1))
+        warnings.warn(TruncationWarning(
+            f"the truncation is saturated: in {share:.0%} of the draws the states holding at "
+            f"least {LARGE_STATE_FRACTION:.0%} of the frames number num_features - 1 = {L - 1} "
+            f"or more (num_features = {L}), so the beta process is cut where the data want "
+            f"more states; raise BPHMMConfig.num_features (e.g. to {2 * L}) and fit again"),
+            stacklevel=3)
+    return result

@@ -14,6 +14,7 @@ import numpy as np
 
 from inference import collapsed, fitted
 from inference import sweep as sw
+from inference.diagnostics import persistent_diagnostics
 from inference.segmentation import normalised_hamming, relabel_first_appearance
 from models.bphmm import BPHMMConfig, emission_sites
 from models.validation import check_int
@@ -253,6 +254,20 @@ class BPHMMResult:
         """[C, S] states with at least 1% of the observed frames in each draw
         (:meth:`num_states_above`), the count the BP-HMM benchmarks compare with the truth."""
         return self.num_states_above(LARGE_STATE_FRACTION)
+
+    @property
+    def truncation_saturated(self) -> bool:
+        """Whether the states holding at least 1% of the observed frames number
+        ``num_features - 1`` or more in most draws: the truncation then cuts the beta process
+        where the data want more states (``fit_bphmm`` warns; raise ``num_features``)."""
+        return bool(np.mean(self.num_large_states >= self.config.num_features - 1) > 0.5)
+
+    def persistent_diagnostics(self, min_mean_run: float, **kwargs):
+        """Convergence of the persistent states over every chain's draws
+        (:func:`inference.diagnostics.persistent_diagnostics`; `min_mean_run` in fitted
+        frames, i.e. blocks when the fit is of block averages)."""
+        return persistent_diagnostics(self.samples["states"], self.mask,
+                                      min_mean_run=min_mean_run, **kwargs)
 
     def chain_log_posterior(self, num_draws: int = 10) -> np.ndarray:
         """[C, J] ``log p(y, F, z, h)`` at J = min(num_draws, draws) evenly spaced draws of

@@ -191,6 +191,16 @@ def test_pipeline_report_invariants(tiny_pipeline):
     assert np.allclose(E.sum(axis=1), 1.0)
     mcmc = json.loads((out / "mcmc_diagnostics.json").read_text())
     assert mcmc["num_chains"] >= 2 and set(mcmc["rhat"]) >= {"num_active_states"}
+    # The persistent states' convergence, over every chain's draws, beside the nuisance.
+    persistent = mcmc["persistent"]
+    assert set(persistent) >= {"reference", "H_P", "K_P", "jaccard", "co_assignment_agreement"}
+    assert persistent["num_chains"] == mcmc["num_chains"]
+    assert set(persistent["H_P"]) >= {"rhat", "ess_bulk", "ess_tail", "chain_means"}
+    assert mcmc["truncation"]["num_features"] == library.scale_settings("tiny")["num_features"]
+    # c chosen from the data, the evidence recorded.
+    selection = report["sequence_effects_selection"]
+    assert selection["method"] == "leave-one-demonstrator-out held-out log predictive"
+    assert report["sequence_effects"] == selection["choice"] in selection["candidates"]
     labels = json.loads((out / "pipeline_labels.json").read_text())["labels"]
     assert len(labels) == report["learned_num_states"]
     assert report["learned_num_states"] + len(report["transient_states"]) == \

@@ -355,3 +355,15 @@ def test_point_estimate_comes_from_the_best_chain():
         BPHMMResult(None, samples, {}, config, mask, data=y, point_from="map")
     with pytest.raises(ValueError, match="point_from must be one of"):
         fit_bphmm(jax.random.PRNGKey(0), y, mask, config, 1, 1, point_from="best")
+
+
+def test_kernel_refuses_a_model_it_does_not_sample():
+    """The sweep is the BP-HMM's Gibbs sampler: another model is an error, not ignored."""
+    from models.bphmm import bphmm_model
+
+    def other_model(y, mask, config):
+        return bphmm_model(y, mask, config=config)
+
+    with pytest.raises(ValueError, match="model: BPHMMGibbs samples models.bphmm.bphmm_model"):
+        BPHMMGibbs(TINY, model=other_model)
+    assert BPHMMGibbs(TINY, model=bphmm_model).model is bphmm_model

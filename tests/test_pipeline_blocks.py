@@ -31,7 +31,7 @@ def test_fit_states_fits_blocks_and_returns_frames(monkeypatch):
     mask[1, 4:8] = False  # sequence 1's block 1 has no observed frame
     y[1, 4:8] = 0.0  # the pipeline zeroes masked frames
     seen = _fake_sampler(monkeypatch, [[0, 1, 1], [0, 0, 1]])
-    s = pipeline.scale_settings("tiny", block_frames=4)
+    s = {**pipeline.scale_settings("tiny", block_frames=4), "sequence_effects": 0.2}
     _, _, seg, num_ids, dwell, persistent = pipeline.fit_states(None, y, mask, s, 4)
     np.testing.assert_allclose(seen["y"][..., 0], [[1.5, 5.5, 8.5], [11.5, 0.0, 18.5]])
     np.testing.assert_array_equal(seen["mask"], [[True, True, True], [True, False, True]])
@@ -50,7 +50,7 @@ def test_block_frames_one_fits_the_frames(monkeypatch):
     y = np.random.default_rng(0).normal(size=(1, 7, 2))
     mask = np.ones((1, 7), bool)
     seen = _fake_sampler(monkeypatch, np.zeros((1, 7), int))
-    s = pipeline.scale_settings("tiny", block_frames=1)
+    s = {**pipeline.scale_settings("tiny", block_frames=1), "sequence_effects": 0.2}
     _, _, seg, _, dwell, persistent = pipeline.fit_states(None, y, mask, s, 7)
     np.testing.assert_array_equal(seen["y"], y)
     np.testing.assert_array_equal(seg, np.zeros((1, 7)))
@@ -63,7 +63,7 @@ def test_a_rare_state_stays_out_of_the_persistent_states(monkeypatch):
     labels[0, 100:102] = 1
     _fake_sampler(monkeypatch, labels)
     y = np.zeros((1, 300, 1))
-    s = pipeline.scale_settings("tiny", block_frames=1)
+    s = {**pipeline.scale_settings("tiny", block_frames=1), "sequence_effects": 0.2}
     _, _, _, _, dwell, persistent = pipeline.fit_states(None, y, np.ones((1, 300), bool), s, 2)
     assert dwell.tolist() == [149.0, 2.0] and persistent.tolist() == [0]
     assert pipeline.left_out_states(dwell, persistent).tolist() == [1]

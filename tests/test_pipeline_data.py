@@ -34,14 +34,20 @@ def data_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("pipeline_data")
     data = _recording(tmp / "session.npz")
     real, fitted = recordings_stage.fit_states, {}
+    real_select = recordings_stage.select_sequence_effects
 
     def keep(*args, **kwargs):
         fitted["states"] = real(*args, **kwargs)
         return fitted["states"]
 
+    def keep_selection(*args, **kwargs):
+        fitted["selection"] = real_select(*args, **kwargs)
+        return fitted["selection"]
+
     probe = tmp / "probe"
     monkeypatch = pytest.MonkeyPatch()
     monkeypatch.setattr(recordings_stage, "fit_states", keep)
+    monkeypatch.setattr(recordings_stage, "select_sequence_effects", keep_selection)
     try:
         # First pass without --rewards only to learn the state names; it stops with the error
         # asking for a rewards file (the names state<k> are not the testbed's).
@@ -58,18 +64,37 @@ def data_run(tmp_path_factory):
     out = tmp / "out"
     monkeypatch = pytest.MonkeyPatch()
     monkeypatch.setattr(recordings_stage, "fit_states", lambda *a, **k: fitted["states"])
+    monkeypatch.setattr(recordings_stage, "select_sequence_effects",
+                        lambda *a, **k: fitted["selection"])
     try:
         pipeline.main(["--data", str(data), "--rewards", str(rewards), "--scale", "tiny",
                        "--out-dir", str(out)])
     finally:
         monkeypatch.undo()
-    return {"data": data, "out": out, "tmp": tmp, "fitted": fitted["states"], "labels": labels}
+    return {"data": data, "out": out, "tmp": tmp, "fitted": fitted["states"], "labels": labels,
+            "selection": fitted["selection"]}
 
 
 @pytest.fixture
 def refit_free(monkeypatch, data_run):
     monkeypatch.setattr(recordings_stage, "fit_states", lambda *a, **k: data_run["fitted"])
+    monkeypatch.setattr(recordings_stage, "select_sequence_effects",
+                        lambda *a, **k: data_run["selection"])
     return data_run
+
+
+def test_sequence_effects_chosen_from_held_out_recordings(data_run):
+    report = json.loads((data_run["out"] / "pipeline_data.json").read_text())
+    sel = report["sequence_effects_selection"]
+    assert sel["method"] == "leave-one-demonstrator-out held-out log predictive"
+    assert sel["candidates"] == [None, 0.2] and sel["folds"] == 2
+    best = int(np.argmax(sel["held_out_log_predictive"]))
+    assert report["sequence_effects"] == sel["choice"] == sel["candidates"][best]
+    assert sel["difference_to_choice"][best] == 0.0
+    assert all(d <= 0.0 for d in sel["difference_to_choice"])
+    # The convergence of the states the POMDP uses, and the truncation's flag.
+    assert report["mcmc"]["persistent"]["num_chains"] == SCALE_SETTINGS["tiny"]["num_chains"]
+    assert isinstance(report["truncation_saturated"], bool)
 
 
 def test_report_lists_skipped_truth_stages(data_run):

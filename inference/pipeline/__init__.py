@@ -47,7 +47,16 @@ from inference.pipeline.settings import (
     report_stage,
     scale_settings,
 )
-from inference.pipeline.states import fit_states, left_out_states, load_labels, parse_labels
+from inference.pipeline.states import (
+    SELECTION_METHOD,
+    bp_config_of,
+    fit_convergence,
+    fit_states,
+    left_out_states,
+    load_labels,
+    parse_labels,
+    select_sequence_effects,
+)
 
 __all__ = [
     "CERTIFICATE_ASSUMPTIONS",
@@ -57,16 +66,19 @@ __all__ = [
     "PLAN_SEARCH",
     "SCALES",
     "SCALE_SETTINGS",
+    "SELECTION_METHOD",
     "SKIPPED_TRUTH_STAGES",
     "STAGES",
     "LearnedPOMDP",
     "MissingRewardsError",
+    "bp_config_of",
     "certify_stage",
     "check_block_frames",
     "check_scale",
     "data_calibration",
     "driver_adapted_gaussians",
     "epochs_of",
+    "fit_convergence",
     "fit_states",
     "label_confusion",
     "learn_pomdp",
@@ -82,6 +94,7 @@ __all__ = [
     "parse_rewards",
     "report_stage",
     "scale_settings",
+    "select_sequence_effects",
     "session_stage",
     "state_gaussians",
     "testbed_rewards",

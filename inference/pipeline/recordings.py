@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -22,7 +23,13 @@ from inference.pipeline.certify import certify_stage, naive_certificate, pac_sta
 from inference.pipeline.decoders import label_confusion, observation_stage, to_labels
 from inference.pipeline.session import DATA_COLUMNS, data_calibration, epochs_of
 from inference.pipeline.settings import DELTA, EPOCH_RULE, PLAN_SEARCH, report_stage, scale_settings
-from inference.pipeline.states import fit_states, left_out_states, parse_labels
+from inference.pipeline.states import (
+    fit_convergence,
+    fit_states,
+    left_out_states,
+    parse_labels,
+    select_sequence_effects,
+)
 
 SKIPPED_TRUTH_STAGES = (
     {"stage": "hamming", "reason": "Hamming distance to the true behaviours needs the true "
@@ -155,6 +162,7 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     import jax
 
     from inference import certificate, pac, planning
+    from inference.gibbs import TruncationWarning
     from inference.observation import MISSING
     from inference.planning import robust
     from inference.segmentation import decode_epochs
@@ -185,8 +193,23 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     report_stage(f"{rec.y.shape[0]} recordings loaded ({int(rec.mask.sum())} observed "
                  f"frames, {nl} lanes, {na} actions)", t0)
 
-    fit, bp_config, segmentation, num_ids, dwell, persistent = fit_states(
-        keys["fit"], y, rec.mask, s, F)
+    s, selection = select_sequence_effects(jax.random.fold_in(keys["fit"], 1), y, rec.mask, s)
+    report_stage(f"sequence_effects = {s['sequence_effects']} ({selection['method']})", t0)
+    # A saturated truncation is not a fit of the model asked for: refit once with twice the
+    # features (fit_bphmm warns if that saturates too).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", TruncationWarning)
+        states = fit_states(keys["fit"], y, rec.mask, s, F)
+    refit = None
+    if states[0].truncation_saturated:
+        refit = {"saturated_at": s["num_features"], "refit_with": 2 * s["num_features"]}
+        report_stage(f"truncation saturated at num_features = {s['num_features']}: refitting "
+                     f"with {2 * s['num_features']}", t0)
+        s = {**s, "num_features": 2 * s["num_features"]}
+        states = fit_states(keys["fit"], y, rec.mask, s, F)
+    fit, bp_config, segmentation, num_ids, dwell, persistent = states
+    convergence, _ = fit_convergence(fit, s, F)
+    convergence["truncation"]["refit"] = refit
     K_all, K = int(fit.num_states), len(persistent)
     transient = left_out_states(dwell, persistent)
     report_stage(f"BP-HMM: {K_all} states ({K} persistent)", t0)
@@ -288,7 +311,9 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     report = {
         "data": data_name, "scale": scale, "seed": seed, "horizon": H, "delta": DELTA,
         "reward_max": Rmax, "reward_source": reward_source, "block_frames": s["block_frames"],
-        "sequence_effects": s["sequence_effects"], "num_sequences": int(N),
+        "sequence_effects": s["sequence_effects"], "sequence_effects_selection": selection,
+        "mcmc": convergence, "truncation_saturated": convergence["truncation"]["saturated"],
+        "num_sequences": int(N),
         "observed_frames": int(rec.mask.sum()),
         "epoch_frames": F, "num_lanes": nl, "num_lanes_source": "max lane in the data + 1",
         "num_actions": na, "num_actions_source": "max action in the data + 1",

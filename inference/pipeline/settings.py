@@ -35,20 +35,26 @@ SCALE_SETTINGS = {
     # epochs, horizon, labelled calibration frames per behaviour (held poses) and annotated
     # epochs. Gaussian emissions on 12-frame block averages (10 Hz, as the published BP-AR-HMM
     # motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al. 2012), with sequence
-    # offsets of the means (recordings of different people) and two re-splits a sweep; the
-    # measurements behind each choice are in docs/scale_settings.md.
-    "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+    # offsets of the means (recordings of different people) whose concentration is chosen from
+    # the data (select_sequence_effects: leave-one-demonstrator-out held-out log predictive
+    # over `sequence_effects_candidates`, None = no offsets, each fold `select_sweeps` warmup
+    # and kept sweeps of one chain), and two re-splits a sweep (chosen by the chains' collapsed
+    # log posteriors); the measurements behind each choice are in docs/scale_settings.md.
+    "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
+                 sequence_effects_candidates=(None, 0.2), select_sweeps=(10, 10),
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
                  num_chains=2, mc_samples=20_000, truth_samples=20_000, num_epochs=3000,
                  horizon=3, num_beliefs=32, calibration_frames=2000, calibration_epochs=500),
-    "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+    "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
+                    sequence_effects_candidates=(None, 0.05, 0.2, 1.0), select_sweeps=(150, 150),
                     num_sequences=4, num_resplits=2,
                     num_frames=14000, num_features=30, num_warmup=300, num_samples=300,
                     num_chains=4, mc_samples=10**6, truth_samples=200_000, num_epochs=40_000,
                     horizon=8, num_beliefs=128, calibration_frames=5000,
                     calibration_epochs=2000),
-    "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects=0.2,
+    "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
+                  sequence_effects_candidates=(None, 0.05, 0.2, 1.0), select_sweeps=(300, 300),
                   num_sequences=4, num_resplits=2,
                   num_frames=14000, num_features=30, num_warmup=2000, num_samples=2000,
                   num_chains=4, mc_samples=10**6, truth_samples=10**6, num_epochs=200_000,
