@@ -39,6 +39,7 @@ EXPECTED = {
     "bench_observation": "python -m benchmarks.bench_observation",
     "bench_planning": "python -m benchmarks.bench_planning",
     "bench_exercise": "python -m benchmarks.bench_exercise",
+    "bench_compile": "python -m benchmarks.bench_compile",
 }
 
 

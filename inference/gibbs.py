@@ -18,6 +18,7 @@ import pickle
 import tempfile
 import warnings
 from functools import partial
+from operator import attrgetter
 from typing import Any, NamedTuple
 
 import jax
@@ -31,6 +32,7 @@ from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
 from inference import sweep as sw
+from inference.compile_cache import cache_writes_fail, use_compilation_cache
 from inference.result import LARGE_STATE_FRACTION, BPHMMResult, check_point_from
 from models.bphmm import BPHMMConfig, bphmm_model, emission_sites
 from models.validation import check_int
@@ -438,7 +440,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
               checkpoint_every: int | None = None, stop_after: int | None = None,
               init_params: dict | None = None, devices=None,
               shard_sequences: bool = False,
-              point_from: str = "best_chain") -> BPHMMResult | None:
+              point_from: str = "best_chain",
+              compilation_cache=True) -> BPHMMResult | None:
     """Fit the BP-(AR-)HMM by Gibbs sampling under ``numpyro.infer.MCMC``.
 
     Before it compiles, it drops jax's compiled executables if this process holds over a third
@@ -454,9 +457,9 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
       num_chains: independent chains; chain_method "sequential", "parallel" (one device per
         chain, e.g. XLA_FLAGS=--xla_force_host_platform_device_count=2) or "vectorized"
         (the kernel vmapped over chains: the same draws as sequential chains up to float
-        rounding, tested). Cost: numpyro compiles the sweep once per sequential chain (its
-        collection loop is cached by a closure made per chain), once for vectorized chains;
-        but under vmap every branch of the moves' conditionals runs, so a vectorized sweep
+        rounding, tested). Cost: the chunk of sweeps compiles once for all sequential
+        chains (and for every later fit of the same config and shapes), once for vectorized
+        chains; but under vmap every branch of the moves' conditionals runs, so a vectorized sweep
         is slower: measured 58 s against 71 s for 2 chains x 120 sweeps at 3 x 4000 frames
         (compile-bound), and over 7x slower per chain at 4 chains x 4 x 14000 frames. (Its
         forward passes run over all L, not also over the active features beside them:
@@ -467,7 +470,11 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         of devices). The same chains as "sequential" for the same key (states identical,
         floats up to rounding; tested on 4 forced host devices). numpyro shows no progress
         bar for it.
-      progress_bar: numpyro's progress bar.
+      progress_bar: a progress bar over the sweeps (tqdm; numpyro's own is off, as the sweeps
+        run in chunks of ``SWEEP_CHUNK``, the last one in full: up to ``SWEEP_CHUNK - 1``
+        sweeps past the last draw are run and not kept, so that the compiled program is the
+        same whatever the sweep counts; the fit's MCMC object is shared by later fits of the
+        same config, data shape and chain layout, which then compile nothing).
       thinning: keep every ``thinning``-th draw (memory: the states cost N*T bytes a draw).
       checkpoint: path; the last state (and the draws so far) is saved there atomically
         every ``checkpoint_every`` sweeps (default: a tenth of the run). If the file exists,
@@ -483,6 +490,9 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         reduces the emission statistics across devices. Same chains as unsharded data.
       point_from: which draws :attr:`BPHMMResult.segmentation` is chosen among:
         "best_chain" (default) or "all" (:class:`BPHMMResult`).
+      compilation_cache: jax's persistent compilation cache (:mod:`inference.compile_cache`):
+        True (default: ``POMDP_HRC_CACHE_DIR``, else the per-user cache folder), False, or a
+        folder; a folder the user set for jax itself is kept.
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
     check_point_from(point_from)  # before the run, not after it
@@ -501,41 +511,98 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     if devices is not None and chain_method != "sharded" and not shard_sequences:
         raise ValueError('devices is used only with chain_method="sharded" or '
                          'shard_sequences=True')
-    method, bar = chain_method, progress_bar
+    method = chain_method
     if chain_method == "sharded":
         method = _sharded_chains(_check_devices(devices, 'chain_method="sharded"', num_chains,
                                                 "num_chains"))
-        bar = progress_bar and num_chains == 1  # numpyro has no bar for a chain transform
     if shard_sequences:
         y, mask = _shard_sequences(y, mask, _check_devices(devices, "shard_sequences",
                                                            y.shape[0], "N (sequences)"))
-    kernel = BPHMMGibbs(config)
-
-    def make_mcmc(warmup, samples, thin):
-        return MCMC(kernel, num_warmup=warmup, num_samples=samples, num_chains=num_chains,
-                    chain_method=method, progress_bar=bar, thinning=thin,
-                    jit_model_args=True)
-
-    if checkpoint is None:
-        if stop_after is not None:
-            raise ValueError("stop_after needs a checkpoint path to resume from")
-        mcmc = make_mcmc(num_warmup, num_samples, thinning)
-        mcmc.run(key, y, mask, init_params=init_params)
-        samples, stats = _collect(mcmc)
-        return _warn_if_saturated(BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
-                                              data=np.asarray(y), point_from=point_from))
-
+    layout = (chain_method, shard_sequences,
+              tuple(devices or jax.devices()) if method is not chain_method or shard_sequences
+              else None)
     total = num_warmup + num_samples
     every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
+    if checkpoint is None and stop_after is not None:
+        raise ValueError("stop_after needs a checkpoint path to resume from")
+    # The chunks' MCMC object, shared by every fit of this config, data shape and chain layout:
+    # its compiled sweep does not depend on the key or the sweep counts.
+    cache_key = (config, tuple(y.shape), str(y.dtype), num_chains, layout)
+    mcmc = _MCMC_OBJECTS.pop(cache_key, None)
+    if mcmc is None:
+        mcmc = _ChunkMCMC(BPHMMGibbs(config), num_warmup=0, num_samples=SWEEP_CHUNK,
+                    num_chains=num_chains, chain_method=method, progress_bar=False,
+                    jit_model_args=True)
+    _MCMC_OBJECTS[cache_key] = mcmc  # most recently used last
+    while len(_MCMC_OBJECTS) > _MAX_MCMC_OBJECTS:
+        _MCMC_OBJECTS.pop(next(iter(_MCMC_OBJECTS)))
+    folder = use_compilation_cache(compilation_cache)
+    with warnings.catch_warnings():
+        if cache_writes_fail(folder):  # a read-only cache is read, not written
+            warnings.filterwarnings("ignore", "Error writing persistent compilation cache")
+        return _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning,
+                           init_params, checkpoint, every, stop_after, point_from,
+                           progress_bar, chain_method)
+
+
+@partial(jax.jit, static_argnums=(0, 3, 4))
+def _sweeps(kernel, state, args, num_sweeps, fields):
+    """`num_sweeps` sweeps of `kernel` from `state`, collecting `fields` of each new state:
+    numpyro's collection loop, jitted once for every run of the same kernel (numpyro jits a new
+    loop at every ``MCMC.run``, so each chunk of a run would trace and compile again)."""
+    def step(state, _):
+        state = kernel.sample(state, args, {})
+        return state, tuple(attrgetter(f)(state) for f in fields)
+
+    return jax.lax.scan(step, state, None, length=num_sweeps)
+
+
+class _ChunkMCMC(MCMC):
+    """numpyro's MCMC whose single-chain loop is :func:`_sweeps` (every chain method of
+    numpyro maps it over the chains as it maps its own loop)."""
+
+    def _single_chain_mcmc(self, init, args, kwargs, collect_fields, remove_sites):
+        rng_key, init_state, init_params = init
+        if init_state is None:
+            init_state = self.sampler.init(rng_key, self.num_warmup, init_params,
+                                           model_args=args, model_kwargs=kwargs)
+        last, values = _sweeps(self.sampler, init_state, args, self.num_samples,
+                               tuple(collect_fields))
+        return dict(zip(collect_fields, values)), last
+
+
+# Sweeps run in chunks of this many (the last one run in full, its extra sweeps not kept): the
+# compiled program is then the same for every sweep count, and chunks give the chain of an
+# uninterrupted run (tests/test_gibbs.py).
+SWEEP_CHUNK = 10
+_MCMC_OBJECTS: dict = {}
+_MAX_MCMC_OBJECTS = 8
+
+
+def _kept(idx, total: int, num_samples: int, thinning: int):
+    """Which sweeps (0-based) a run keeps: numpyro's thinning, the last sweep and every
+    `thinning`-th before it, num_samples // thinning of them."""
+    first = total - (num_samples // thinning) * thinning
+    return (idx >= first) & (idx < total) & ((total - 1 - idx) % thinning == 0)
+
+
+def _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning, init_params,
+                checkpoint, every, stop_after, point_from, progress_bar, chain_method):
+    """fit_bphmm's sampling loop: chunks of SWEEP_CHUNK sweeps of the shared MCMC object, the
+    draws after the warmup kept (every `thinning`-th), a checkpoint written atomically every
+    `every` sweeps when asked, progress shown by one bar over the sweeps."""
+    from tqdm.auto import tqdm
+
+    total = num_warmup + num_samples
     # The chain method too: a vectorized sweep expects every likelihood column in the saved
     # state, a sequential one leaves the unused features' out (sw.log_lik_columns).
     run_id = {"config": config, "shape": tuple(y.shape), "num_warmup": num_warmup,
-              "num_samples": num_samples, "num_chains": num_chains, "thinning": thinning,
-              "chain_method": chain_method,
+              "num_samples": num_samples, "num_chains": mcmc.num_chains,
+              "thinning": thinning, "chain_method": chain_method,
               "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(
                   key.dtype, jax.dtypes.prng_key) else key).tolist()}
-    state, done, kept, mcmc = None, 0, [], None
-    if os.path.exists(checkpoint):
+    state, done, kept = None, 0, []
+    if checkpoint is not None and os.path.exists(checkpoint):
         with open(checkpoint, "rb") as fh:
             saved = pickle.load(fh)
         if saved["run"] != run_id:
@@ -543,27 +610,32 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
                              f"(config, data shape, sizes, chain method or key differ)")
         state = jax.tree.map(jnp.asarray, saved["state"])
         done, kept = saved["done"], saved["kept"]
-    while done < total and (stop_after is None or done < stop_after):
-        n = min(every, total - done)
-        if stop_after is not None:
-            n = min(n, stop_after - done)
-        # One MCMC object per chunk size: it caches its compiled sweep across runs.
-        if mcmc is None or mcmc.num_samples != n:
-            mcmc = make_mcmc(0, n, 1)
-        if state is None:
-            mcmc.run(key, y, mask, init_params=init_params)
-        else:
-            mcmc.post_warmup_state = state
-            mcmc.run(state.rng_key, y, mask)
-        samples, stats = _collect(mcmc)
-        idx = done + np.arange(n)
-        keep = (idx >= num_warmup) & ((idx - num_warmup) % thinning == 0)
-        if keep.any():
-            kept.append(jax.tree.map(lambda a, keep=keep: a[:, keep], (samples, stats)))
-        state = mcmc.last_state
-        done += n
-        _atomic_pickle(checkpoint, {"run": run_id, "state": _to_numpy(state), "done": done,
-                                    "kept": kept})
+    last_saved = done
+    bar = tqdm(total=total, initial=min(done, total), disable=not progress_bar,
+               desc="BP-HMM sweeps", leave=False)
+    try:
+        while done < total and (stop_after is None or done < stop_after):
+            if state is None:
+                mcmc.post_warmup_state = None
+                mcmc.run(key, y, mask, init_params=init_params)
+            else:
+                mcmc.post_warmup_state = state
+                mcmc.run(state.rng_key, y, mask)
+            samples, stats = _collect(mcmc)
+            idx = done + np.arange(SWEEP_CHUNK)
+            keep = _kept(idx, total, num_samples, thinning)
+            if keep.any():
+                kept.append(jax.tree.map(lambda a, keep=keep: a[:, keep], (samples, stats)))
+            state = mcmc.last_state
+            done += SWEEP_CHUNK
+            bar.update(min(done, total) - bar.n)
+            if checkpoint is not None and (done - last_saved >= every or done >= total
+                                           or (stop_after is not None and done >= stop_after)):
+                _atomic_pickle(checkpoint, {"run": run_id, "state": _to_numpy(state),
+                                            "done": done, "kept": kept})
+                last_saved = done
+    finally:
+        bar.close()
     if done < total:
         return None
     samples, stats = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *kept)

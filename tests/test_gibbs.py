@@ -130,6 +130,8 @@ def test_num_states_above_counts_observed_frames_per_draw():
 # ---------------------------------------------------------------------------------------------
 # Determinism and resume (tiny model, shared compiled sizes)
 
+# TINY's four features are saturated by tiny_data's states (TruncationWarning is right).
+@pytest.mark.filterwarnings("ignore::inference.gibbs.TruncationWarning")
 def test_same_seed_and_checkpoint_resume(tmp_path):
     y, mask = tiny_data()
     key = jax.random.PRNGKey(4)
@@ -367,3 +369,25 @@ def test_kernel_refuses_a_model_it_does_not_sample():
     with pytest.raises(ValueError, match="model: BPHMMGibbs samples models.bphmm.bphmm_model"):
         BPHMMGibbs(TINY, model=other_model)
     assert BPHMMGibbs(TINY, model=bphmm_model).model is bphmm_model
+
+
+def test_saturated_truncation_warns_and_is_flagged():
+    """Three well-separated states and a truncation of two: the large states fill it, so the
+    fit warns and says so; with room to spare it does neither."""
+    from inference.gibbs import TruncationWarning
+
+    rng = np.random.default_rng(0)
+    y = np.concatenate([rng.normal(m, 0.1, (1, 60, 2)) for m in (-3.0, 0.0, 3.0)], axis=1)
+    y = y.astype(np.float32)
+    with pytest.warns(TruncationWarning, match="raise BPHMMConfig.num_features"):
+        fit = fit_bphmm(jax.random.PRNGKey(0), y, None, dataclasses.replace(TINY, num_features=2),
+                        num_warmup=4, num_samples=6, progress_bar=False)
+    assert fit.truncation_saturated
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TruncationWarning)
+        roomy = fit_bphmm(jax.random.PRNGKey(0), y, None,
+                          dataclasses.replace(TINY, num_features=8), num_warmup=20,
+                          num_samples=10, progress_bar=False)
+    assert not roomy.truncation_saturated

@@ -1,0 +1,105 @@
+"""Compile once: a second fit of the same config and data shapes compiles nothing, whatever its
+key, sweep counts, thinning or progress bar; the persistent cache for library users follows
+its environment variable and keyword, and a cold or read-only cache folder both work."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from jax import monitoring
+
+from inference import compile_cache
+from inference.gibbs import fit_bphmm
+from models.bphmm import BPHMMConfig
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = BPHMMConfig(num_features=6)
+_events = []
+monitoring.register_event_duration_secs_listener(
+    lambda name, duration, **kw: _events.append(name))
+
+
+def _data(T=300):
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(2, T, 2)).astype(np.float32)
+    y[:, T // 2:] += 3.0
+    return y
+
+
+def _compilations(fn):
+    """Backend compilations (cache hits and misses alike) while `fn` runs."""
+    _events.clear()
+    fn()
+    return sum(name.endswith("backend_compile_duration") for name in _events)
+
+
+def test_second_fit_compiles_nothing():
+    y = _data()
+    first = _compilations(lambda: fit_bphmm(jax.random.PRNGKey(0), y, None, CONFIG, 3, 4,
+                                            progress_bar=False))
+    assert first > 0  # the listener sees compilations
+    again = _compilations(lambda: fit_bphmm(jax.random.PRNGKey(7), y, None, CONFIG, 25, 14,
+                                            thinning=2, progress_bar=True))
+    assert again == 0
+
+
+def test_resolve_follows_the_variable_and_the_keyword(monkeypatch, tmp_path):
+    monkeypatch.delenv(compile_cache.ENV, raising=False)
+    assert compile_cache.resolve(True) == compile_cache.default_cache_dir()
+    assert compile_cache.resolve(False) is None
+    assert compile_cache.resolve(tmp_path) == tmp_path
+    for off in ("0", "off", "False", ""):
+        monkeypatch.setenv(compile_cache.ENV, off)
+        assert compile_cache.resolve(True) is None
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "c"))
+    assert compile_cache.resolve(True) == tmp_path / "c"
+    assert compile_cache.resolve(tmp_path / "k") == tmp_path / "k"  # the keyword wins
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    if sys.platform.startswith("linux"):
+        assert compile_cache.default_cache_dir() == tmp_path / "xdg" / "pomdp-hrc" / "jax"
+
+
+SCRIPT = textwrap.dedent("""
+    import time, numpy as np, jax
+    from inference.gibbs import fit_bphmm
+    from models.bphmm import BPHMMConfig
+    y = np.random.default_rng(0).normal(size=(1, 200, 2)).astype(np.float32)
+    fit = fit_bphmm(jax.random.PRNGKey(0), y, None, BPHMMConfig(num_features=4), 2, 2,
+                    progress_bar=False)
+    print("cache", jax.config.jax_compilation_cache_dir, "states", fit.samples["states"].shape)
+""")
+
+
+def _fit_in_a_new_process(env):
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"} | env
+    out = subprocess.run([sys.executable, "-W", "error", "-c", SCRIPT], capture_output=True,
+                         text=True, timeout=900, check=False, env=env | {"PYTHONPATH": str(REPO)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout
+
+
+@pytest.mark.parametrize("state", ["cold", "read_only", "off"])
+def test_library_cache_folder(state, tmp_path):
+    folder = tmp_path / "cache"
+    env = {compile_cache.ENV: "off" if state == "off" else str(folder)}
+    if state == "read_only":
+        _fit_in_a_new_process(env)  # fill it, then take the write bits away
+        entries = sorted(os.listdir(folder))
+        assert entries
+        folder.chmod(0o555)
+    try:
+        out = _fit_in_a_new_process(env)
+    finally:
+        if folder.exists():
+            folder.chmod(0o755)
+    if state == "off":
+        assert "cache None" in out and not folder.exists()
+    else:
+        assert f"cache {folder}" in out and os.listdir(folder)
+    if state == "read_only":
+        assert sorted(os.listdir(folder)) == entries  # read, not written
