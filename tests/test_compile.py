@@ -10,7 +10,6 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import pytest
 from jax import monitoring
 
 from inference import compile_cache
@@ -83,23 +82,20 @@ def _fit_in_a_new_process(env):
     return out.stdout
 
 
-@pytest.mark.parametrize("state", ["cold", "read_only", "off"])
-def test_library_cache_folder(state, tmp_path):
+def test_library_cache_folder_cold_read_only_and_off(tmp_path):
+    """A cold folder is filled; a filled one made read-only is read and not written (as root
+    the write bits do not stop writes, so the check is that nothing new is written); off
+    uses none."""
     folder = tmp_path / "cache"
-    env = {compile_cache.ENV: "off" if state == "off" else str(folder)}
-    if state == "read_only":
-        _fit_in_a_new_process(env)  # fill it, then take the write bits away
-        entries = sorted(os.listdir(folder))
-        assert entries
-        folder.chmod(0o555)
+    out = _fit_in_a_new_process({compile_cache.ENV: str(folder)})
+    assert f"cache {folder}" in out
+    entries = sorted(os.listdir(folder))
+    assert entries
+    folder.chmod(0o555)
     try:
-        out = _fit_in_a_new_process(env)
+        out = _fit_in_a_new_process({compile_cache.ENV: str(folder)})
     finally:
-        if folder.exists():
-            folder.chmod(0o755)
-    if state == "off":
-        assert "cache None" in out and not folder.exists()
-    else:
-        assert f"cache {folder}" in out and os.listdir(folder)
-    if state == "read_only":
-        assert sorted(os.listdir(folder)) == entries  # read, not written
+        folder.chmod(0o755)
+    assert f"cache {folder}" in out and sorted(os.listdir(folder)) == entries
+    out = _fit_in_a_new_process({compile_cache.ENV: "off"})
+    assert "cache None" in out

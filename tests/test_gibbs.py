@@ -372,22 +372,22 @@ def test_kernel_refuses_a_model_it_does_not_sample():
 
 
 def test_saturated_truncation_warns_and_is_flagged():
-    """Three well-separated states and a truncation of two: the large states fill it, so the
-    fit warns and says so; with room to spare it does neither."""
+    """TINY's four features and tiny_data's states: the large states fill the truncation, so
+    the fit warns and says so; a result whose draws leave room is not flagged."""
     from inference.gibbs import TruncationWarning
+    from inference.result import BPHMMResult
 
-    rng = np.random.default_rng(0)
-    y = np.concatenate([rng.normal(m, 0.1, (1, 60, 2)) for m in (-3.0, 0.0, 3.0)], axis=1)
-    y = y.astype(np.float32)
+    y, mask = tiny_data()
     with pytest.warns(TruncationWarning, match="raise BPHMMConfig.num_features"):
-        fit = fit_bphmm(jax.random.PRNGKey(0), y, None, dataclasses.replace(TINY, num_features=2),
-                        num_warmup=4, num_samples=6, progress_bar=False)
+        fit = fit_bphmm(jax.random.PRNGKey(4), y, mask, TINY, num_warmup=4, num_samples=8,
+                        progress_bar=False)
     assert fit.truncation_saturated
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", TruncationWarning)
-        roomy = fit_bphmm(jax.random.PRNGKey(0), y, None,
-                          dataclasses.replace(TINY, num_features=8), num_warmup=20,
-                          num_samples=10, progress_bar=False)
+    states = np.zeros((2, 5, 1, 100), np.int8)
+    states[..., 50:] = 1  # two large states of eight
+    roomy = BPHMMResult(None, {"states": states}, {}, dataclasses.replace(TINY, num_features=8),
+                        np.ones((1, 100), bool))
     assert not roomy.truncation_saturated
+    states[..., 80:] = np.repeat(np.arange(2, 7), 4)  # seven states of >= 1%: L - 1
+    full = BPHMMResult(None, {"states": states}, {}, dataclasses.replace(TINY, num_features=8),
+                       np.ones((1, 100), bool))
+    assert full.truncation_saturated

@@ -40,8 +40,11 @@ def data_run(tmp_path_factory):
         fitted["states"] = real(*args, **kwargs)
         return fitted["states"]
 
-    def keep_selection(*args, **kwargs):
-        fitted["selection"] = real_select(*args, **kwargs)
+    def keep_selection(key, y, mask, s):
+        # The selection's own fits are tested in tests/test_experiments.py (tiny pipeline);
+        # here one candidate, so the record's form is checked without refitting.
+        fitted["selection"] = real_select(key, y, mask, {**s, "sequence_effects_candidates":
+                                                         (0.2,)})
         return fitted["selection"]
 
     probe = tmp / "probe"
@@ -87,7 +90,7 @@ def test_sequence_effects_chosen_from_held_out_recordings(data_run):
     report = json.loads((data_run["out"] / "pipeline_data.json").read_text())
     sel = report["sequence_effects_selection"]
     assert sel["method"] == "leave-one-demonstrator-out held-out log predictive"
-    assert sel["candidates"] == [None, 0.2] and sel["folds"] == 2
+    assert sel["candidates"] == [0.2] and sel["folds"] == 2
     best = int(np.argmax(sel["held_out_log_predictive"]))
     assert report["sequence_effects"] == sel["choice"] == sel["candidates"][best]
     assert sel["difference_to_choice"][best] == 0.0
@@ -222,3 +225,15 @@ def test_library_names_a_bad_in_memory_recording(tmp_path):
                           action=np.zeros((1, 5), int))
     with pytest.raises(ValueError, match="in-memory recordings: sequence 0, frame 3"):
         learn_pomdp(rec, scale="tiny")
+
+
+def test_one_recording_has_no_demonstrator_to_hold_out():
+    from inference.pipeline import select_sequence_effects
+
+    s = {**SCALE_SETTINGS["tiny"]}
+    chosen, record = select_sequence_effects(None, np.zeros((1, 24, 2)), np.ones((1, 24), bool),
+                                             s)
+    assert chosen["sequence_effects"] is None and record["choice"] is None
+    assert "one recording" in record["reason"]
+    fixed, record = select_sequence_effects(None, None, None, {**s, "sequence_effects": 0.5})
+    assert fixed["sequence_effects"] == 0.5 and record["method"] == "fixed by the scale settings"
