@@ -85,7 +85,10 @@ class BPHMMResult:
     """Output of :func:`fit_bphmm`.
 
     Attributes:
-      mcmc: the numpyro MCMC object (of the last chunk when checkpointing).
+      mcmc: the numpyro MCMC object that ran the fit's chunks of sweeps (its own samples are
+        the last chunk's; ``samples`` and ``stats`` hold the fit). It is shared with later
+        fits of the same config, data shape and chain layout, which run on it: read the fit
+        from this result, not from ``mcmc`` after another fit.
       samples: dict site -> numpy [chains, draws, ...] (states as int8/int16).
       stats: dict of per-draw numpy arrays [C, S, ...]: "log_joint", "obs_log_lik"
         (log p(y | z, theta)), "num_active_states", "num_shared_features", "log_likelihood"
