@@ -27,6 +27,8 @@ import warnings
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from inference.segmentation import normalised_hamming
+
 __all__ = ["PersistentDiagnostics", "persistent_diagnostics", "persistent_states"]
 
 # `co_assignment_within_0.05`: the absolute tolerance on each chain's co-assignment frequency.
@@ -82,7 +84,7 @@ def _persistence(z_obs: np.ndarray, seq_start: np.ndarray, num_ids: int, min_mea
                  min_share: float) -> tuple[np.ndarray, np.ndarray]:
     """Per draw of z_obs[D, F]: (persistent bool [D, num_ids], frame counts [D, num_ids]).
 
-    The pipeline's rule (experiments/pipeline.py `fit_states`): mean run >= min_mean_run and
+    The pipeline's rule (`inference.pipeline.fit_states`): mean run >= min_mean_run and
     share of the observed frames >= min_share, computed with the same float operations.
     """
     num_draws, num_frames = z_obs.shape
@@ -102,7 +104,7 @@ def persistent_states(z, mask, *, min_mean_run: float, min_share: float = 0.01) 
 
     A state is persistent when its mean run length over the observed frames is at least
     `min_mean_run` and it holds at least `min_share` of the observed frames: the pipeline's
-    rule for S_D (experiments/pipeline.py `fit_states`). Runs are counted on each sequence's
+    rule for S_D (`inference.pipeline.fit_states`). Runs are counted on each sequence's
     observed frames only (`inference.segmentation.mean_dwell`). `min_mean_run` is in the units
     of z: frames for a frame segmentation, blocks for the sampler's block draws. Returns the
     sorted ids, int64.
@@ -119,15 +121,6 @@ def persistent_states(z, mask, *, min_mean_run: float, min_share: float = 0.01) 
     return np.flatnonzero(keep[0]).astype(np.int64)
 
 
-def _hamming(a: np.ndarray, b: np.ndarray) -> float:
-    """Normalised Hamming distance of two compact label vectors after Hungarian matching
-    (`inference.segmentation.normalised_hamming`, on labels already made 0..K-1)."""
-    na, nb = int(a.max()) + 1, int(b.max()) + 1
-    conf = np.bincount(a * nb + b, minlength=na * nb).reshape(na, nb)
-    rows, cols = linear_sum_assignment(-conf)
-    return float(1.0 - conf[rows, cols].sum() / a.size)
-
-
 def _medoid(z_obs: np.ndarray, max_candidates: int) -> tuple[int, float, int]:
     """(flat index, mean distance, number of candidates) of the medoid of evenly spaced draws.
 
@@ -140,11 +133,10 @@ def _medoid(z_obs: np.ndarray, max_candidates: int) -> tuple[int, float, int]:
                      .round().astype(np.int64))
     if cand.size == 1:
         return int(cand[0]), 0.0, 1
-    compact = [np.unique(z_obs[i], return_inverse=True)[1].astype(np.int64) for i in cand]
     dist = np.zeros((cand.size, cand.size))
     for i in range(cand.size):
         for j in range(i + 1, cand.size):
-            dist[i, j] = dist[j, i] = _hamming(compact[i], compact[j])
+            dist[i, j] = dist[j, i] = normalised_hamming(z_obs[cand[i]], z_obs[cand[j]])
     score = dist.sum(axis=1) / (cand.size - 1)
     best = int(np.argmin(score))
     return int(cand[best]), float(score[best]), int(cand.size)

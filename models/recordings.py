@@ -123,10 +123,7 @@ def load_recordings(path, *, nan_policy: str = "error", max_gap: int = 5,
     allowed sequence (e.g. AR order + 1). dtype: float dtype of y.
     """
     path = Path(path)
-    if nan_policy not in NAN_POLICIES:
-        raise ValueError(f"nan_policy must be one of {NAN_POLICIES}, got {nan_policy!r}")
-    if int(max_gap) < 0:
-        raise ValueError(f"max_gap must be >= 0, got {max_gap}")
+    _check_options(nan_policy, max_gap)  # before reading the file
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
@@ -141,16 +138,20 @@ def load_recordings(path, *, nan_policy: str = "error", max_gap: int = 5,
                             min_length=min_length, name=str(path))
 
 
+def _check_options(nan_policy: str, max_gap) -> None:
+    if nan_policy not in NAN_POLICIES:
+        raise ValueError(f"nan_policy must be one of {NAN_POLICIES}, got {nan_policy!r}")
+    if int(max_gap) < 0:
+        raise ValueError(f"max_gap must be >= 0, got {max_gap}")
+
+
 def check_recordings(rec: Recordings, *, nan_policy: str = "error", max_gap: int = 5,
                      num_dims: int | None = None, num_lanes: int | None = None,
                      num_actions: int | None = None, num_labels: int | None = None,
                      min_length: int = 1, name: str = "recordings") -> Recordings:
     """Validate in-memory `Recordings` as :func:`load_recordings` validates a file (same
     options; `name` stands for the file in errors) and apply the NaN policy."""
-    if nan_policy not in NAN_POLICIES:
-        raise ValueError(f"nan_policy must be one of {NAN_POLICIES}, got {nan_policy!r}")
-    if int(max_gap) < 0:
-        raise ValueError(f"max_gap must be >= 0, got {max_gap}")
+    _check_options(nan_policy, max_gap)
     ranges = {"lane": num_lanes, "front": 2, "action": num_actions, "label": num_labels}
     _validate(name, rec, num_dims=num_dims, ranges=ranges, min_length=min_length)
     return _apply_nan_policy(name, rec, nan_policy, int(max_gap))

@@ -155,6 +155,7 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     `inference.result.LARGE_STATE_FRACTION`) are left out of S_D; their frames are decoded into
     the persistent states.
     """
+    from inference.diagnostics import persistent_states
     from inference.gibbs import fit_bphmm
     from inference.result import LARGE_STATE_FRACTION
     from inference.segmentation import mean_dwell
@@ -171,7 +172,8 @@ def fit_states(key, y, mask, s: dict, epoch_frames: int):
     num_ids = int(segmentation.max()) + 1
     dwell = mean_dwell(segmentation, mask, num_ids)
     share = np.bincount(segmentation[mask], minlength=num_ids) / max(int(mask.sum()), 1)
-    persistent = np.flatnonzero((dwell >= epoch_frames) & (share >= LARGE_STATE_FRACTION))
+    persistent = persistent_states(segmentation, mask, min_mean_run=epoch_frames,
+                                   min_share=LARGE_STATE_FRACTION)
     if len(persistent) == 0:
         raise RuntimeError(f"no learned state persists for one decision epoch with at least "
                            f"{LARGE_STATE_FRACTION:.0%} of the observed frames (mean runs "
