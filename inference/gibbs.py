@@ -31,6 +31,7 @@ from numpyro.infer import MCMC
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
+from inference import distributed as dist
 from inference import sweep as sw
 from inference.compile_cache import cache_writes_fail, use_compilation_cache
 from inference.result import LARGE_STATE_FRACTION, BPHMMResult, check_point_from
@@ -330,10 +331,6 @@ _jitted_init = jax.jit(BPHMMGibbs._init_state, static_argnums=0)
 # fit_bphmm
 
 
-def _to_numpy(tree):
-    return jax.tree.map(np.asarray, tree)
-
-
 def _atomic_pickle(path, obj):
     path = os.fspath(path)
     directory = os.path.dirname(os.path.abspath(path))
@@ -353,30 +350,56 @@ CHAIN_METHODS = ("sequential", "parallel", "vectorized", "sharded")
 
 
 def _sharded_chains(devices):
-    """numpyro chain transform: chains split over a 1-D device mesh ("chains" axis).
-
-    Each device runs its share of the chains one after another (`lax.map`), so a chain's
-    sweep is the un-batched program of a sequential chain (a vmapped sweep would run every
-    branch of the moves' conditionals). `jax.jit` around `shard_map` places numpyro's
-    unsharded inputs (keys, start states) on the mesh.
-    """
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("chains",))
-    spec = jax.sharding.PartitionSpec("chains")
+    """numpyro chain transform: chains split over a 1-D device mesh ("chains" axis), started
+    by :func:`_sharded_init` and run by :func:`_sharded_sweeps`, each compiled once for every
+    run of the same kernel (numpyro hands the transform a new closure at every ``MCMC.run``;
+    jitting that closure would compile every chunk of a fit again)."""
+    devices = tuple(devices)
 
     def transform(run_chain):
-        per_device = jax.shard_map(lambda args: jax.lax.map(run_chain, args), mesh=mesh,
-                                   in_specs=spec, out_specs=spec, check_vma=False)
-        return jax.jit(per_device)
+        mcmc, options = run_chain.func.__self__, run_chain.keywords
+        fields, args = tuple(options["collect_fields"]), options["args"]
+
+        def run(map_args):
+            rng_key, state, init_params = map_args
+            if state is None:
+                state = _sharded_init(devices, mcmc.sampler, rng_key, init_params, args)
+            return _sharded_sweeps(devices, mcmc.sampler, mcmc.num_samples, fields, state,
+                                   args)
+
+        return run
 
     return transform
 
 
-def _shard_sequences(y, mask, devices):
-    """y and mask split over a 1-D device mesh along the sequence axis ("sequences")."""
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("sequences",))
-    spec = jax.sharding.PartitionSpec("sequences")
-    sharding = jax.sharding.NamedSharding(mesh, spec)
-    return jax.device_put(y, sharding), jax.device_put(mask, sharding)
+def _over_chains(devices, per_chain):
+    """`per_chain(chain's value, args)` mapped over the chains, each device running its share
+    one after another (`lax.map`): a chain's sweep is then the un-batched program of a
+    sequential chain (a vmapped sweep would run every branch of the moves' conditionals).
+    The data (args) are replicated on every device."""
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("chains",))
+    chains, whole = jax.sharding.PartitionSpec("chains"), jax.sharding.PartitionSpec()
+    return jax.shard_map(lambda values, args: jax.lax.map(partial(per_chain, args=args), values),
+                         mesh=mesh, in_specs=(chains, whole), out_specs=chains,
+                         check_vma=False)
+
+
+@partial(jax.jit, static_argnums=(0, 1))
+def _sharded_init(devices, kernel, rng_keys, init_params, args):
+    def init(value, args):
+        rng_key, params = value
+        return kernel.init(rng_key, 0, params, model_args=args, model_kwargs={})
+
+    return _over_chains(devices, init)((rng_keys, init_params), args)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+def _sharded_sweeps(devices, kernel, num_sweeps, fields, states, args):
+    def run(state, args):
+        last, values = _sweeps(kernel, state, args, num_sweeps, fields)
+        return dict(zip(fields, values)), last
+
+    return _over_chains(devices, run)(states, args)
 
 
 def _check_devices(devices, what: str, count: int, count_name: str):
@@ -390,8 +413,8 @@ def _check_devices(devices, what: str, count: int, count_name: str):
 
 
 def _collect(mcmc):
-    samples = _to_numpy(mcmc.get_samples(group_by_chain=True))
-    extra = _to_numpy(mcmc.get_extra_fields(group_by_chain=True))
+    samples, extra = dist.to_host((mcmc.get_samples(group_by_chain=True),
+                                   mcmc.get_extra_fields(group_by_chain=True)))
     stats = {k: extra[k] for k in _STATS}
     stats.update(extra["info"]._asdict())
     return samples, stats
@@ -468,8 +491,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         "sharded": chains split over the devices with `jax.shard_map` (one or more chains
         per device, each running the un-batched sweep; num_chains a multiple of the number
         of devices). The same chains as "sequential" for the same key (states identical,
-        floats up to rounding; tested on 4 forced host devices). numpyro shows no progress
-        bar for it.
+        floats up to rounding; tested on 4 forced host devices), and over several processes
+        the same draws as one process with as many devices (tests/test_distributed.py).
       progress_bar: a progress bar over the sweeps (tqdm; numpyro's own is off, as the sweeps
         run in chunks of ``SWEEP_CHUNK``, the last one in full: up to ``SWEEP_CHUNK - 1``
         sweeps past the last draw are run and not kept, so that the compiled program is the
@@ -488,6 +511,16 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         (`NamedSharding`, N a multiple of the number of devices); XLA partitions the sweep,
         whose per-sequence work (message passing, feature flips) is independent, and
         reduces the emission statistics across devices. Same chains as unsharded data.
+        With several processes, each passes only its own sequences as ``y`` and ``mask``
+        (process p: global sequences p * n ... (p + 1) * n - 1, the same n everywhere), and
+        the result has no training data (``data`` None). XLA's partitioning of the sweep
+        still all-gathers the data inside every sweep (benchmarks/distributed_scaling.py), so
+        this saves loading, not sampling, memory, and is slow across processes.
+        Several processes (``jax.distributed``, :mod:`inference.launch`): every process calls
+        fit_bphmm with the same arguments (checked before sampling, :func:`inference.
+        distributed.agree`; a refused input raises in every process), gets the whole result
+        back, and process 0 alone reads and writes the checkpoint. Only "sharded" chains or
+        ``shard_sequences`` are accepted, and no persistent compilation cache is used.
       point_from: which draws :attr:`BPHMMResult.segmentation` is chosen among:
         "best_chain" (default) or "all" (:class:`BPHMMResult`).
       compilation_cache: jax's persistent compilation cache (:mod:`inference.compile_cache`):
@@ -495,29 +528,61 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         folder; a folder the user set for jax itself is kept.
     Returns: a :class:`BPHMMResult` (None when stopped by ``stop_after``).
     """
-    check_point_from(point_from)  # before the run, not after it
     _release_compiled_code_near_map_limit()
-    y, mask = sw.validate_data(y, mask, config)
-    num_warmup = check_int("num_warmup", num_warmup, 0)
-    num_samples = check_int("num_samples", num_samples, 1)
-    num_chains = check_int("num_chains", num_chains, 1)
-    thinning = check_int("thinning", thinning, 1)
-    if config.anneal_sweeps > num_warmup:
-        raise ValueError(f"config.anneal_sweeps = {config.anneal_sweeps} must be at most "
-                         f"num_warmup = {num_warmup}: annealed sweeps target a tempered "
-                         f"posterior, so none may be kept")
-    if chain_method not in CHAIN_METHODS:
-        raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, got {chain_method!r}")
-    if devices is not None and chain_method != "sharded" and not shard_sequences:
-        raise ValueError('devices is used only with chain_method="sharded" or '
-                         'shard_sequences=True')
+    # Every check before sampling, in every process: a process that refuses its input tells
+    # the others (dist.agree), so that none waits in a collective the other never enters.
+    local_share = shard_sequences and dist.num_processes() > 1  # y: this process's sequences
+    fields, error = {}, None
+    try:
+        check_point_from(point_from)  # before the run, not after it
+        first = jax.process_index() * np.shape(y)[0] if local_share else 0
+        y, mask = sw.validate_data(y, mask, config, first_sequence=first)
+        num_warmup = check_int("num_warmup", num_warmup, 0)
+        num_samples = check_int("num_samples", num_samples, 1)
+        num_chains = check_int("num_chains", num_chains, 1)
+        thinning = check_int("thinning", thinning, 1)
+        if config.anneal_sweeps > num_warmup:
+            raise ValueError(f"config.anneal_sweeps = {config.anneal_sweeps} must be at most "
+                             f"num_warmup = {num_warmup}: annealed sweeps target a tempered "
+                             f"posterior, so none may be kept")
+        if chain_method not in CHAIN_METHODS:
+            raise ValueError(f"chain_method must be one of {CHAIN_METHODS}, "
+                             f"got {chain_method!r}")
+        if dist.num_processes() > 1 and chain_method != "sharded" and not shard_sequences:
+            raise ValueError(f'with {dist.num_processes()} processes, fit_bphmm needs '
+                             f'chain_method="sharded" or shard_sequences=True (chain method '
+                             f'{chain_method!r} would run the same chains in every process)')
+        if chain_method == "sharded" and shard_sequences:
+            raise ValueError('chain_method="sharded" and shard_sequences=True both split over '
+                             'the devices: choose one')
+        if devices is not None and chain_method != "sharded" and not shard_sequences:
+            raise ValueError('devices is used only with chain_method="sharded" or '
+                             'shard_sequences=True')
+        if chain_method == "sharded":
+            _check_devices(devices, 'chain_method="sharded"', num_chains, "num_chains")
+        if shard_sequences:
+            total_sequences = y.shape[0] * (dist.num_processes() if local_share else 1)
+            _check_devices(devices, "shard_sequences", total_sequences, "N (sequences)")
+        data = ({"sequence shape [T, D]": y.shape[1:], "data dtype": str(y.dtype),
+                 "number of own sequences": y.shape[0]} if local_share
+                else {"data": np.asarray(y), "mask": np.asarray(mask)}
+                if dist.num_processes() > 1 else {})  # one process: nothing to compare
+        fields = {"config": config, "key": key, "num_warmup": num_warmup,
+                  "num_samples": num_samples, "num_chains": num_chains, "thinning": thinning,
+                  "chain_method": chain_method, "shard_sequences": shard_sequences,
+                  "devices": [d.id for d in devices or jax.devices()],
+                  "checkpoint": checkpoint is not None, "checkpoint_every": checkpoint_every,
+                  "stop_after": stop_after,
+                  "init_params": init_params, "point_from": point_from, **data}
+    except (TypeError, ValueError) as err:
+        error = err
+    dist.agree(fields, error=error)
     method = chain_method
     if chain_method == "sharded":
-        method = _sharded_chains(_check_devices(devices, 'chain_method="sharded"', num_chains,
-                                                "num_chains"))
+        method = _sharded_chains(list(devices or jax.devices()))
     if shard_sequences:
-        y, mask = _shard_sequences(y, mask, _check_devices(devices, "shard_sequences",
-                                                           y.shape[0], "N (sequences)"))
+        y, mask = dist.global_sequences(np.asarray(y), np.asarray(mask),
+                                        list(devices or jax.devices()))
     layout = (chain_method, shard_sequences,
               tuple(devices or jax.devices()) if method is not chain_method or shard_sequences
               else None)
@@ -536,13 +601,22 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     _MCMC_OBJECTS[cache_key] = mcmc  # most recently used last
     while len(_MCMC_OBJECTS) > _MAX_MCMC_OBJECTS:
         _MCMC_OBJECTS.pop(next(iter(_MCMC_OBJECTS)))
-    folder = use_compilation_cache(compilation_cache)
-    with warnings.catch_warnings():
-        if cache_writes_fail(folder):  # a read-only cache is read, not written
-            warnings.filterwarnings("ignore", "Error writing persistent compilation cache")
-        return _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning,
-                           init_params, checkpoint, every, stop_after, point_from,
-                           progress_bar, chain_method)
+    # Several processes: no persistent cache, not even the user's own (jax writes it from
+    # process 0 only, under keys the other processes do not read, so process 0 would start
+    # sampling minutes before the others, and gloo gives up on a peer 30 s late).
+    several = dist.num_processes() > 1
+    folder = use_compilation_cache(False if several else compilation_cache)
+    cache_was_on = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", cache_was_on and not several)
+    try:
+        with warnings.catch_warnings():
+            if cache_writes_fail(folder):  # a read-only cache is read, not written
+                warnings.filterwarnings("ignore", "Error writing persistent compilation cache")
+            return _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning,
+                               init_params, checkpoint, every, stop_after, point_from,
+                               progress_bar, chain_method)
+    finally:
+        jax.config.update("jax_enable_compilation_cache", cache_was_on)
 
 
 @partial(jax.jit, static_argnums=(0, 3, 4))
@@ -601,17 +675,21 @@ def _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning, i
               "thinning": thinning, "chain_method": chain_method,
               "key": np.asarray(jax.random.key_data(key) if jnp.issubdtype(
                   key.dtype, jax.dtypes.prng_key) else key).tolist()}
-    state, done, kept = None, 0, []
-    if checkpoint is not None and os.path.exists(checkpoint):
+    state, done, kept, saved = None, 0, [], None
+    # Process 0 reads and writes the checkpoint; the others get it from process 0.
+    if checkpoint is not None and dist.is_first_process() and os.path.exists(checkpoint):
         with open(checkpoint, "rb") as fh:
             saved = pickle.load(fh)
+    saved = dist.broadcast_from_first(saved) if checkpoint is not None else None
+    if saved is not None:
         if saved["run"] != run_id:
             raise ValueError(f"checkpoint {checkpoint} belongs to a different run "
                              f"(config, data shape, sizes, chain method or key differ)")
         state = jax.tree.map(jnp.asarray, saved["state"])
         done, kept = saved["done"], saved["kept"]
     last_saved = done
-    bar = tqdm(total=total, initial=min(done, total), disable=not progress_bar,
+    bar = tqdm(total=total, initial=min(done, total),
+               disable=not (progress_bar and dist.is_first_process()),
                desc="BP-HMM sweeps", leave=False)
     try:
         while done < total and (stop_after is None or done < stop_after):
@@ -621,26 +699,31 @@ def _run_chunks(mcmc, key, y, mask, config, num_warmup, num_samples, thinning, i
             else:
                 mcmc.post_warmup_state = state
                 mcmc.run(state.rng_key, y, mask)
-            samples, stats = _collect(mcmc)
             idx = done + np.arange(SWEEP_CHUNK)
             keep = _kept(idx, total, num_samples, thinning)
-            if keep.any():
+            if keep.any():  # a chunk of warmup or thinned-out sweeps is not gathered at all
+                samples, stats = _collect(mcmc)
                 kept.append(jax.tree.map(lambda a, keep=keep: a[:, keep], (samples, stats)))
             state = mcmc.last_state
             done += SWEEP_CHUNK
             bar.update(min(done, total) - bar.n)
             if checkpoint is not None and (done - last_saved >= every or done >= total
                                            or (stop_after is not None and done >= stop_after)):
-                _atomic_pickle(checkpoint, {"run": run_id, "state": _to_numpy(state),
-                                            "done": done, "kept": kept})
+                host_state = dist.to_host(state)  # a collective: in every process
+                if dist.is_first_process():
+                    _atomic_pickle(checkpoint, {"run": run_id, "state": host_state,
+                                                "done": done, "kept": kept})
                 last_saved = done
     finally:
         bar.close()
     if done < total:
         return None
     samples, stats = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *kept)
-    return _warn_if_saturated(BPHMMResult(mcmc, samples, stats, config, np.asarray(mask),
-                                          data=np.asarray(y), point_from=point_from))
+    # A sequence-sharded multi-process fit leaves the data where they are: no training data
+    # in its result (its point then comes from all chains, its idata has no log likelihood).
+    data = np.asarray(y) if y.is_fully_addressable else None
+    return _warn_if_saturated(BPHMMResult(mcmc, samples, stats, config, dist.to_host(mask),
+                                          data=data, point_from=point_from))
 
 
 class TruncationWarning(UserWarning):

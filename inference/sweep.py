@@ -942,8 +942,11 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
     return refresh(new, data, fam, batched=batched), info
 
 
-def validate_data(y, mask, config):
+def validate_data(y, mask, config, *, first_sequence: int = 0):
     """Checked `(y, mask)` for `fit_bphmm` and the fitted-model methods (same messages).
+
+    ``first_sequence``: the number of y's first sequence in the messages (a process's own
+    sequences of a sequence-sharded multi-process fit are numbered globally).
 
     Returns y as a float array with masked frames zeroed, and mask as bool. Raises TypeError
     for a wrong config, y dtype or mask dtype, ValueError naming the sequence and frame for
@@ -969,7 +972,8 @@ def validate_data(y, mask, config):
     bad = mask & ~np.all(np.isfinite(y), axis=-1)
     if bad.any():
         n, t = np.argwhere(bad)[0]
-        raise ValueError(f"y is not finite at an observed frame: sequence {n}, frame {t} "
+        raise ValueError(f"y is not finite at an observed frame: sequence "
+                         f"{first_sequence + n}, frame {t} "
                          f"({int(bad.sum())} such frames); mask them out or fix the data")
     need = config.ar_order + 1 if config.emission == "ar" else 1
     usable = np.asarray(EmissionFamily(config).usable(jnp.asarray(mask)))
@@ -977,7 +981,8 @@ def validate_data(y, mask, config):
         if mask[n].sum() < need or not usable[n].any():
             what = (f"{need} observed frames (ar_order + 1, with the lags of at least one frame "
                     f"observed)" if config.emission == "ar" else "one observed frame")
-            raise ValueError(f"sequence {n} has {int(mask[n].sum())} observed frames; "
+            raise ValueError(f"sequence {first_sequence + n} has {int(mask[n].sum())} "
+                             f"observed frames; "
                              f"the {config.emission} model needs at least {what}")
     return jnp.asarray(np.where(mask[..., None], y, 0.0), dtype=jnp.result_type(float)), \
         jnp.asarray(mask)
