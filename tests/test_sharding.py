@@ -19,7 +19,9 @@ PRELUDE = """
 import jax, numpy as np
 assert jax.device_count() == 4, jax.devices()
 from tests.problems import tiny_data, TINY
-from inference.gibbs import fit_bphmm
+from inference.gibbs import TruncationWarning, fit_bphmm
+import warnings
+warnings.filterwarnings("ignore", category=TruncationWarning)  # TINY's L = 4 is saturated
 y, mask = tiny_data()
 key = jax.random.PRNGKey(5)
 
