@@ -577,14 +577,15 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
     except (TypeError, ValueError) as err:
         error = err
     dist.agree(fields, error=error)
+    mesh_devices = list(devices or jax.devices())
     method = chain_method
     if chain_method == "sharded":
-        method = _sharded_chains(list(devices or jax.devices()))
+        method = _sharded_chains(mesh_devices)
     if shard_sequences:
         y, mask = dist.global_sequences(np.asarray(y), np.asarray(mask),
-                                        list(devices or jax.devices()))
+                                        mesh_devices)
     layout = (chain_method, shard_sequences,
-              tuple(devices or jax.devices()) if method is not chain_method or shard_sequences
+              tuple(mesh_devices) if method is not chain_method or shard_sequences
               else None)
     total = num_warmup + num_samples
     every = check_int("checkpoint_every", checkpoint_every or max(1, total // 10), 1)
