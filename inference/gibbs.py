@@ -201,9 +201,20 @@ class BPHMMGibbs(MCMCKernel):
             jnp.sum(jnp.sum(used, 0) >= 2).astype(jnp.int32), gs.log_marginal)
 
     def with_data(self, state, y, mask):
-        """The same site values with caches recomputed for new data (Geweke tests)."""
+        """The same site values with caches recomputed for new data (Geweke tests). With
+        sequence offsets, those of the pairs that are off are the sweep's pseudo-prior draws,
+        whose law reads the data (sw.EmissionFamily.offset_pseudo_prior): they are drawn
+        again for the new data, the conditional of the target the sweep leaves invariant."""
         data = self._data((y, mask), {})
-        gs = self._to_sweep(state.z, data)
+        values = state.z
+        if self.config.sequence_effects is not None:
+            emission = self._emission(values)
+            fam = self._family.with_concentration(emission.concentration)
+            draw = fam.offset_pseudo_draw(jax.random.fold_in(state.rng_key, 1), emission.params,
+                                          data, emission.concentration)
+            on = values["features"].astype(bool)[..., None]
+            values = {**values, "emission_offsets": jnp.where(on, emission.offsets, draw)}
+        gs = self._to_sweep(values, data)
         return self._finish(gs, state.info, state.z, data, state.rng_key, state.iteration)
 
     # -- MCMCKernel API --------------------------------------------------------------------
@@ -417,6 +428,14 @@ def _collect(mcmc):
                                    mcmc.get_extra_fields(group_by_chain=True)))
     stats = {k: extra[k] for k in _STATS}
     stats.update(extra["info"]._asdict())
+    bad = np.argwhere(np.asarray(stats["nan_scores"]) > 0)
+    if bad.size:
+        chain, draw = (int(i) for i in bad[0])
+        raise RuntimeError(
+            f"the sweep's feature step scored NaN (chain {chain}, draw {draw}, "
+            f"{int(np.asarray(stats['nan_scores']).sum())} scores in all): its likelihood "
+            f"cache lacks a column it read (inference.sweep.log_lik_columns), a bug of the "
+            f"sampler; please report it with the config")
     return samples, stats
 
 

@@ -123,7 +123,9 @@ class BPHMMResult:
     def idata(self):
         """arviz InferenceData.
 
-        posterior: every site except the state sequences (in ``samples["states"]``).
+        posterior: every site except the state sequences (in ``samples["states"]``); with
+        sequence offsets, ``emission_offsets`` of the pairs whose feature is off are the
+        sampler's pseudo-prior draws (docs/usage.md, step 1), not posterior draws.
         sample_stats, label-invariant, so R-hat across chains means something: ``lp`` (log
         joint), ``obs_log_lik`` (log p(y | z, theta), which the eta terms of lp do not drown),
         ``num_active_states``, ``num_shared_features`` (used by >= 2 sequences),

@@ -11,7 +11,10 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
 
   1. ``"features"``: each ``f_ik`` with ``z`` summed out, by exact Gibbs, or, for features of
      small weight (``config.feature_mh_below``), by Metropolis-Hastings from the prior
-     (:func:`update_features`);
+     (:func:`update_features`); with sequence offsets, the offsets of the pairs that are off
+     come from a pseudo-prior centred on the sequence's own frames (Carlin and Chib 1995,
+     :meth:`EmissionFamily.offset_pseudo_prior`), so that a sequence can adopt a state that
+     another one has;
   2. ``"births"``: reversible-jump birth / death of a feature unique to one sequence, one
      proposal per sequence, ``z`` summed out (:func:`birth_death`);
   3. ``z`` by forward filtering, backward sampling (:func:`sample_states`). Steps 1-3 form a
@@ -31,7 +34,8 @@ Order of one sweep (``config.moves`` switches the optional ones off for ablation
 
 With sequence offsets (``config.sequence_effects``, :class:`OffsetParams`) the offsets are
 integrated out wherever the emission parameters are (steps 2 and 4, and step 5 updates their
-concentration c the same way, :func:`update_concentration`), drawn given z in step 6, and a
+concentration c the same way, :func:`update_concentration`), drawn given z in step 6 (those
+of the pairs that are off from the pseudo-prior, which only step 1 reads), and a
 birth proposes the sequence's own parameters (Gaussian: the mean ``mean_k + offset_ik``, whose
 law is the NIW with kappa ``kappa c / (kappa + c)``; VAR: the intercept plus ``offset_ik``).
 
@@ -112,6 +116,9 @@ class GibbsState(NamedTuple):
     stickiness: Float[Array, ""]  # kappa
     log_lik: Float[Array, "T N L"]  # emission log-likelihood at `emission` (0 if unusable)
     log_marginal: Float[Array, " N"]  # forward-algorithm log p(y_i | f_i, eta_i, theta)
+    # With sequence offsets: [N, L] log prior / pseudo-prior at each pair's offset, what step 1
+    # adds to a switch-on (EmissionFamily.offset_log_on_ratio); None without.
+    offset_log_ratio: Any = None
 
 
 class OffsetParams(NamedTuple):
@@ -128,6 +135,7 @@ class SweepInfo(NamedTuple):
     """Counts of one sweep, per move (tries count only proposals that could be made)."""
 
     feature_flips: Any  # f_ik changed by step 1
+    nan_scores: Any  # step 1's forward scores that were NaN (a cache bug: fit_bphmm raises)
     birth_tries: Any
     birth_accepts: Any
     death_tries: Any
@@ -148,7 +156,7 @@ class SweepInfo(NamedTuple):
 def empty_info(dtype, num_hypers: int = 2) -> SweepInfo:
     zero = jnp.zeros((), jnp.int32)
     return SweepInfo(zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero, zero,
-                     zero, jnp.zeros(num_hypers, dtype))
+                     zero, zero, jnp.zeros(num_hypers, dtype))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,10 +215,13 @@ class EmissionFamily:
             return self.family.offset_log_likelihood(emission.params, emission.offsets, y, mask)
         return self.family.log_likelihood(emission, y, mask)
 
-    def draw_emission(self, key, prior, data, z, num, *, stats=None):
+    def draw_emission(self, key, prior, data, z, num, *, stats=None, features=None):
         """Every state's parameters (and offsets) from their conditional given z (``stats``:
         the statistics of z when the caller has them, in the form of
-        :func:`inference.split_merge._partner_stats`: with sequence offsets per sequence)."""
+        :func:`inference.split_merge._partner_stats`: with sequence offsets per sequence).
+        With offsets, those of the (sequence, feature) pairs off in ``features`` [N, L] come
+        from the pseudo-prior (:meth:`offset_pseudo_prior`) instead of the prior, and the
+        return is (emission, the pseudo-prior's (loc, precision)) for :func:`refresh`."""
         c = self.concentration
         if c is None:
             if stats is None:
@@ -223,8 +234,81 @@ class EmissionFamily:
             seq = self.family.sequence_stats(data.y, data.mask, z, num)
         stats, _ = self.family.offset_stats(seq, c)
         params = self.family.sample(key, self.family.posterior(prior, stats))
-        return OffsetParams(params, self.family.offset_draw(key_offsets, params, seq, c),
-                            jnp.asarray(c, params.cov.dtype))
+        if features is None:
+            offsets = self.family.offset_draw(key_offsets, params, seq, c)
+            return OffsetParams(params, offsets, jnp.asarray(c, params.cov.dtype))
+        key_offsets, key_pseudo = jax.random.split(key_offsets)
+        pseudo = self.offset_pseudo_prior(params, data, c)
+        offsets = jnp.where(features[..., None],
+                            self.family.offset_draw(key_offsets, params, seq, c),
+                            _normal_draw(key_pseudo, pseudo[0], params.cov, pseudo[1]))
+        return OffsetParams(params, offsets, jnp.asarray(c, params.cov.dtype)), pseudo
+
+    def offset_pseudo_draw(self, key, params, data, concentration):
+        """``[N, L, D]`` offsets from the pseudo-prior (:meth:`offset_pseudo_prior`)."""
+        loc, prec = self.offset_pseudo_prior(params, data, concentration)
+        return _normal_draw(key, loc, params.cov, prec)
+
+    # Pseudo-prior (Carlin and Chib 1995) of the offsets of unused (sequence, feature) pairs.
+    # Such an offset does not touch the likelihood, so the sampler may give it any law that
+    # does not read the offset itself, its feature flags or z; step 1 then weighs a switch-on
+    # by prior / pseudo-prior at the offset (update_features' `log_on_ratio`). Drawn from the
+    # prior N(0, cov_k / c), a switch-on meets an offset sqrt(1/c) sds off the sequence's own
+    # frames (D / (2c) nats a frame, 90 at D = 9, c = 0.05): a sequence could never adopt a
+    # state another one has. The pseudo-prior is instead the offset's conditional given
+    # sequence i's frames that feature k would explain: a mean-shift of the frames'
+    # whitened residuals from the frame it explains best, each frame weighted by
+    # exp(-max(0, d2 - D) / 2) for its squared distance d2 (about 1 for a typical frame of
+    # the state, whose d2 is about D, and 0.01 three sds off).
+    PSEUDO_PRIOR_PASSES = 3
+
+    def offset_pseudo_prior(self, params, data, concentration):
+        """``(loc [N, L, D], precision [N, L])``: the pseudo-prior of the offsets of unused
+        (sequence, feature) pairs is ``N(loc_ik, cov_k / precision_ik)``; a function of the
+        data and the shared parameters ``params`` alone (the comment above says why)."""
+        hi = lax.Precision.HIGHEST
+        dim = data.y.shape[-1]
+        chol = jnp.linalg.cholesky(params.cov)  # [L, D, D]
+        resid = jnp.swapaxes(self.family.offset_residuals(params, data.y, data.mask), 1, 2)
+        resid = jnp.matmul(resid, jnp.swapaxes(jnp.linalg.inv(chol), -1, -2)[None],
+                           precision=hi)  # whitened, [N, L, T, D]
+        usable = data.usable[:, None, :]
+        sq = jnp.sum(resid * resid, -1)  # [N, L, T]
+        start = jnp.argmin(jnp.where(usable, sq, jnp.inf), -1)  # the best-explained frame
+        centre = jnp.take_along_axis(resid, start[..., None, None], 2)[:, :, 0]  # [N, L, D]
+        for _ in range(self.PSEUDO_PRIOR_PASSES):
+            d2 = (sq - 2.0 * jnp.einsum("nktd,nkd->nkt", resid, centre, precision=hi)
+                  + jnp.sum(centre * centre, -1)[..., None])
+            weights = jnp.where(usable, jnp.exp(-0.5 * jnp.maximum(d2 - dim, 0.0)), 0.0)
+            count = jnp.sum(weights, -1)  # [N, L]
+            total = jnp.einsum("nkt,nktd->nkd", weights, resid, precision=hi)
+            centre = total / jnp.maximum(count, 1e-6)[..., None]
+        loc = jnp.einsum("kij,nkj->nki", chol, total / (count + concentration)[..., None],
+                         precision=hi)
+        return loc, count + concentration
+
+    def offset_log_on_ratio(self, emission: OffsetParams, data, pseudo=None):
+        """``[N, L]`` log prior(offset_ik) - log pseudo-prior(offset_ik) at the current
+        offsets: what a switch-on of f_ik gains besides the likelihood (update_features).
+        ``pseudo``: the pseudo-prior's (loc, precision) at these parameters, when known."""
+        params, offsets, c = emission.params, emission.offsets, emission.concentration
+        loc, prec = pseudo if pseudo is not None else self.offset_pseudo_prior(params, data, c)
+        whiten = jnp.linalg.inv(jnp.linalg.cholesky(params.cov))  # [L, D, D]
+
+        def maha(v):
+            w = jnp.einsum("kij,nkj->nki", whiten, v, precision=lax.Precision.HIGHEST)
+            return jnp.sum(w * w, -1)
+
+        dim = offsets.shape[-1]
+        return (0.5 * dim * (jnp.log(c) - jnp.log(prec)) - 0.5 * c * maha(offsets)
+                + 0.5 * prec * maha(offsets - loc))
+
+
+def _normal_draw(key, loc, cov, precision):
+    """``[N, L, D]`` draws of N(loc_ik, cov_k / precision_ik)."""
+    eps = jax.random.normal(key, loc.shape, loc.dtype)
+    return loc + jnp.einsum("kij,nkj->nki", jnp.linalg.cholesky(cov), eps,
+                            precision=lax.Precision.HIGHEST) / jnp.sqrt(precision)[..., None]
 
 
 class TemperedFamily:
@@ -446,11 +530,13 @@ def unused_features_scored(key, f, omega, mh_below, dtype):
     return proposed & ~jnp.any(f, axis=0)
 
 
-def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
-                    compact=True):
+def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, log_on_ratio=None,
+                    skip=True, compact=True):
     """Step 1: each ``f_ik`` given everything else, ``z`` summed out, sequentially over k and
     vectorised over sequences (given omega_k the sequences' entries are independent); returns
-    (f, cur, flips).
+    (f, cur, flips, nan_scores): the number of forward scores it used that were NaN, which a
+    correct cache never gives (a NaN would silently block its flip: ``u < sigmoid(NaN)`` is
+    false), so that the caller can fail loudly.
 
     Feature k with ``omega_k >= mh_below``: exact Gibbs, one forward pass for the flipped
     column. Otherwise Metropolis-Hastings with the prior as independence proposal,
@@ -461,13 +547,20 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
     proposes a change (``lax.cond``): for the features no sequence uses omega_k is of order
     ``ibp_mass / (L N)``, so it is skipped almost always. ``skip=False`` computes it every
     time (the reference path of the tests: same draws). ``compact`` as in :func:`marginal`.
+
+    ``log_on_ratio`` [N, L] (sequence offsets): what f_ik = 1 gains over f_ik = 0 besides the
+    likelihood and omega, log prior / pseudo-prior at the offset of (i, k)
+    (:meth:`EmissionFamily.offset_log_on_ratio`): both kernels then target the posterior
+    extended by the pseudo-prior of the unused pairs' offsets (Carlin and Chib 1995).
     """
     num_feat = f.shape[1]
     prior_logit = jnp.log(omega) - jnp.log1p(-omega)
+    if log_on_ratio is None:
+        log_on_ratio = jnp.zeros(f.shape, eta.dtype)
     u, u_prop = _feature_draws(key, f.shape, eta.dtype)
 
     def body(k, carry):
-        f, cur, flips = carry
+        f, cur, flips, nans = carry
         fk = f[:, k]
         gibbs = omega[k] >= mh_below
         proposed = jnp.where(gibbs, ~fk, u_prop[k] < omega[k])
@@ -481,14 +574,17 @@ def update_features(key, f, cur, omega, eta, ll_t, mh_below=0.0, *, skip=True,
         on = jnp.where(fk, cur, flip)
         off = jnp.where(fk, flip, cur)
         # off = -inf when k is the last active feature: the all-off configuration is impossible.
-        logit = jnp.where(off == -jnp.inf, jnp.inf, prior_logit[k] + on - off)
+        bonus = log_on_ratio[:, k]
+        logit = jnp.where(off == -jnp.inf, jnp.inf, prior_logit[k] + on - off + bonus)
         # MH: a proposal with no active feature has flip = -inf and is never accepted.
-        accept = change & (jnp.log(u[k]) < flip - cur)
+        accept = change & (jnp.log(u[k]) < flip - cur + jnp.where(proposed, bonus, -bonus))
         new = jnp.where(gibbs, u[k] < jax.nn.sigmoid(logit), jnp.where(accept, proposed, fk))
         flips = flips + jnp.sum(new != fk).astype(jnp.int32)
-        return f.at[:, k].set(new), jnp.where(new == fk, cur, flip), flips
+        nans = nans + jnp.sum(jnp.isnan(flip) & (gibbs | change)).astype(jnp.int32)
+        return f.at[:, k].set(new), jnp.where(new == fk, cur, flip), flips, nans
 
-    return lax.fori_loop(0, num_feat, body, (f, cur, jnp.zeros((), jnp.int32)))
+    zero = jnp.zeros((), jnp.int32)
+    return lax.fori_loop(0, num_feat, body, (f, cur, zero, zero))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -841,13 +937,17 @@ def _refresh_widths(num_feat, batched):
 
 
 def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
-            batched: bool = False, compact: bool | None = None) -> GibbsState:
+            batched: bool = False, compact: bool | None = None, pseudo=None) -> GibbsState:
     """Recompute the caches (log-likelihood and forward marginal) from the parameters: the
     likelihood columns of the features some sequence uses (:func:`log_lik_columns`), or of
     all L (:func:`_refresh_widths`); ``compact`` as in :func:`marginal`, by default
-    ``not batched`` (:func:`sweep`)."""
+    ``not batched`` (:func:`sweep`). With sequence offsets also the offsets' log prior /
+    pseudo-prior (``pseudo``: the pseudo-prior's (loc, precision), when known)."""
     if compact is None:
         compact = not batched
+    if isinstance(state.emission, OffsetParams):
+        state = state._replace(offset_log_ratio=fam.with_concentration(
+            state.emission.concentration).offset_log_on_ratio(state.emission, data, pseudo))
     ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
                            _refresh_widths(state.features.shape[1], batched))
     return state._replace(log_lik=ll_t, log_marginal=marginal(
@@ -883,9 +983,11 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
             ll_t = lax.cond(jnp.any(extra), lambda: jnp.where(
                 extra, log_lik_columns(fam, params, extra, data, PROPOSAL_WIDTHS), ll_t),
                 lambda: ll_t)
-        f, cur, flips = update_features(k_feat, f, cur, omega, eta, ll_t,
-                                        config.feature_mh_below, compact=compact)
-        info = info._replace(feature_flips=flips)
+        f, cur, flips, nans = update_features(k_feat, f, cur, omega, eta, ll_t,
+                                              config.feature_mh_below,
+                                              log_on_ratio=state.offset_log_ratio,
+                                              compact=compact)
+        info = info._replace(feature_flips=flips, nan_scores=nans)
     prior1 = fam.prior(data, 1)
     if "births" in moves and config.num_birth_proposals > 0:
         params, f, cur, ll_t, tries, accepts = birth_death(
@@ -933,13 +1035,18 @@ def sweep(key, state: GibbsState, data: SweepData, config: BPHMMConfig,
         k_draws, [shape_g, shape_s, shape_a, shape_b,
                   jnp.full((1,), config.ibp_mass_prior[0] + num_feat, dtype)])
     eta = eta_from_log_gammas(f, log_g, log_s)
-    params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, stats=z_stats)
+    pseudo = None
+    if has_offsets:
+        params, pseudo = fam.draw_emission(k_theta, prior_all, data, z, num_feat,
+                                           stats=z_stats, features=f)
+    else:
+        params = fam.draw_emission(k_theta, prior_all, data, z, num_feat, stats=z_stats)
     omega = omega_from_log_gammas(log_x, log_y)
     if config.resample_ibp_mass:
         _, rate = ibp_mass_posterior(omega, config.ibp_mass_prior)
         mass = jnp.exp(log_m[0]) / rate
     new = GibbsState(f, omega, eta, params, z, mass, gamma, kappa, ll_t, cur)
-    return refresh(new, data, fam, batched=batched), info
+    return refresh(new, data, fam, batched=batched, pseudo=pseudo), info
 
 
 def validate_data(y, mask, config, *, first_sequence: int = 0):

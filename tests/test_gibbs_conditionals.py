@@ -79,10 +79,13 @@ def test_compact_state_draws_are_the_all_feature_draws(x64, monkeypatch):
         assert len(np.unique(z[:, 0])) > 1  # the draws vary
 
 
-def exact_sweep_distribution(f0, eta, ll, omega, mh_below=0.0):
+def exact_sweep_distribution(f0, eta, ll, omega, mh_below=0.0, bonus=None):
     """P(f' | f0) of one sequential sweep over k (one sequence), by enumeration: exact Gibbs
-    for omega_k >= mh_below, else MH with proposal Bernoulli(omega_k)."""
+    for omega_k >= mh_below, else MH with proposal Bernoulli(omega_k). ``bonus`` [L]: the
+    log weight of f_k = 1 besides omega and the likelihood (prior / pseudo-prior of the
+    offsets, update_features' log_on_ratio)."""
     num_feat = f0.size
+    bonus = np.zeros(num_feat) if bonus is None else bonus
     probs = {}
     for final in itertools.product([0, 1], repeat=num_feat):
         p = 1.0
@@ -92,13 +95,14 @@ def exact_sweep_distribution(f0, eta, ll, omega, mh_below=0.0):
             on[k], off[k] = True, False
             l_on, l_off = brute_marginal(on, eta, ll), brute_marginal(off, eta, ll)
             if omega[k] >= mh_below:
-                w_on = omega[k] * np.exp(l_on)
+                w_on = omega[k] * np.exp(l_on + bonus[k])
                 w_off = (1 - omega[k]) * np.exp(l_off) if np.isfinite(l_off) else 0.0
                 p_on = w_on / (w_on + w_off)
             elif cur[k]:  # stays on if on is proposed, or off is proposed and refused
-                p_on = omega[k] + (1 - omega[k]) * (1 - min(1.0, np.exp(l_off - l_on)))
+                p_on = omega[k] + (1 - omega[k]) * (
+                    1 - min(1.0, np.exp(l_off - l_on - bonus[k])))
             else:
-                p_on = omega[k] * min(1.0, np.exp(l_on - l_off))
+                p_on = omega[k] * min(1.0, np.exp(l_on - l_off + bonus[k]))
             p *= p_on if final[k] else 1 - p_on
             cur[k] = bool(final[k])
         probs[final] = p
@@ -113,11 +117,16 @@ def chi_square_pvalue(counts, probs):
     return stats.chisquare(counts[keep], expected).pvalue
 
 
-@pytest.mark.parametrize("mh_below, width", [(0.0, None), (0.5, None), (0.0, 2)])
-def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_below, width):
+@pytest.mark.parametrize("mh_below, width, with_ratio", [
+    (0.0, None, False), (0.5, None, False), (0.0, 2, False), (0.0, None, True),
+    (0.5, None, True)])
+def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_below, width,
+                                                       with_ratio):
     """mh_below = 0: Gibbs for every feature; 0.5: omega = (0.3, 0.7, 0.05), so features 0 and
     2 take the MH kernel (feature 2's proposal changes nothing in most draws). width 2: the
-    compact forward passes whenever they fit (sequence 0 starts with 2 features of 3)."""
+    compact forward passes whenever they fit (sequence 0 starts with 2 features of 3).
+    with_ratio: a log weight of each f_ik = 1 besides the likelihood, as sequence offsets'
+    prior / pseudo-prior give it (both kernels)."""
     if width is not None:
         monkeypatch.setattr(g, "COMPACT_WIDTHS", (width,))
     eta, ll, omega = tiny_problem(1)
@@ -125,17 +134,20 @@ def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_belo
         omega = np.array([0.3, 0.7, 0.05])
     f0 = np.array([[True, False, True], [False, True, False]])
     cur = g.marginal(jnp.asarray(f0), jnp.asarray(eta), jnp.asarray(ll))
+    bonus = (np.random.default_rng(5).normal(0.0, 1.5, f0.shape) if with_ratio
+             else np.zeros(f0.shape))
     num_draws = 4000
     keys = jax.random.split(jax.random.PRNGKey(3), num_draws)
 
     def run(skip):
         return jax.jit(jax.vmap(lambda k: g.update_features(
             k, jnp.asarray(f0), cur, jnp.asarray(omega), jnp.asarray(eta), jnp.asarray(ll),
-            mh_below, skip=skip)))(keys)
+            mh_below, log_on_ratio=jnp.asarray(bonus), skip=skip)))(keys)
 
-    f_new, cur_new, flips = run(True)
+    f_new, cur_new, flips, nans = run(True)
+    assert not np.asarray(nans).any()
     # Skipping the forward passes that no proposal needs changes no draw.
-    f_ref, cur_ref, _ = run(False)
+    f_ref, cur_ref, _, _ = run(False)
     np.testing.assert_array_equal(np.asarray(f_new), np.asarray(f_ref))
     np.testing.assert_allclose(np.asarray(cur_new), np.asarray(cur_ref), rtol=1e-12)
     f_new = np.asarray(f_new)
@@ -148,7 +160,8 @@ def test_feature_sweep_matches_sequential_conditionals(x64, monkeypatch, mh_belo
     assert f_new.any(-1).all(), "a sequence lost all its features"
     np.testing.assert_array_equal(np.asarray(flips), np.sum(f_new != f0[None], axis=(1, 2)))
     for seq in range(2):
-        probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega, mh_below)
+        probs = exact_sweep_distribution(f0[seq], eta[seq], ll[:, seq], omega, mh_below,
+                                         bonus[seq])
         cells = list(probs)
         counts = [np.sum(np.all(f_new[:, seq] == np.array(c, bool), -1)) for c in cells]
         assert chi_square_pvalue(counts, [probs[c] for c in cells]) > P_FLOOR
@@ -178,14 +191,20 @@ def test_feature_step_reads_only_the_columns_it_is_given():
         cache = jnp.where(jnp.asarray(used) | extra, jnp.asarray(ll), jnp.nan)
         return step(key, cache), extra
 
-    (f_p, cur_p, flips_p), extra = jax.jit(jax.vmap(partial_cache))(keys)
-    f_full, cur_full, flips_full = jax.jit(jax.vmap(lambda k: step(k, jnp.asarray(ll))))(keys)
+    (f_p, cur_p, flips_p, nans), extra = jax.jit(jax.vmap(partial_cache))(keys)
+    f_full, cur_full, flips_full, _ = jax.jit(jax.vmap(lambda k: step(k, jnp.asarray(ll))))(keys)
+    assert not np.asarray(nans).any(), "step 1 read a NaN column of the partial cache"
     extra = np.asarray(extra)
     assert not extra[:, :3].any() and 0.2 < extra[:, 3].mean() < 0.8
     np.testing.assert_array_equal(np.asarray(f_p), np.asarray(f_full))
     np.testing.assert_array_equal(np.asarray(cur_p), np.asarray(cur_full))
     np.testing.assert_array_equal(np.asarray(flips_p), np.asarray(flips_full))
     assert np.asarray(f_p)[:, :, 3].any(), "feature 3 was never switched on: nothing tested"
+    # The guard: a NaN in a column that step 1 reads (feature 0's, in sequence 0's Gibbs
+    # score of feature 1) is counted, so fit_bphmm fails instead of refusing the flip.
+    broken = jnp.asarray(ll).at[:, :, 0].set(jnp.nan)
+    nans = jax.jit(jax.vmap(lambda k: step(k, broken)))(keys[:20])[3]
+    assert np.all(np.asarray(nans) > 0)
 
 
 @pytest.mark.parametrize("emission,offsets", [("gaussian", None), ("gaussian", 0.5),

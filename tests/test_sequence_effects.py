@@ -324,9 +324,14 @@ def test_var_birth_conditional_is_the_priors_factorisation(x64):
 
 
 def _offset_statistics(values, y):
+    """The offsets of the (sequence, feature) pairs that are on: the others are the sampler's
+    pseudo-prior draws (inference.sweep.EmissionFamily.offset_pseudo_prior), not the model's."""
+    on = values["features"].astype(jnp.float32)[..., None]
     off = values["emission_offsets"]
+    num = jnp.maximum(jnp.sum(on) * off.shape[-1], 1.0)
     return jnp.concatenate([test_statistics(values, y), jnp.stack([
-        jnp.mean(off), jnp.mean(jnp.abs(off)), jnp.log(values["sequence_effects"])])])
+        jnp.sum(on * off) / num, jnp.sum(on * jnp.abs(off)) / num,
+        jnp.log(values["sequence_effects"])])])
 
 
 # The Gaussian variant is in the slow tier (with its long version): its chains are
@@ -492,3 +497,140 @@ def test_per_driver_duplicates_merge():
     # Observed 0.99 (200 runs); 0.0 when the allocation scored every driver at the shared
     # means. 0.5 is 10 binomial standard deviations below 0.99 at n = 100.
     assert merged >= 0.5, (merged, float(gain), counts.sum(0))
+
+
+# ---------------------------------------------------------------------------------------------
+# The pseudo-prior of the unused pairs' offsets (inference.sweep.EmissionFamily)
+
+
+def _pseudo_problem(emission, seed=0, num_frames=60, shift=(2.5, -2.0)):
+    """Two sequences, two states (means far apart); sequence 1 shows state 0 only, at a
+    personal posture `shift` (5 within-state sds) from sequence 0's."""
+    rng = np.random.default_rng(seed)
+    means = np.array([[0.0, 0.0], [6.0, 6.0]])
+    y = np.zeros((2, num_frames, 2))
+    z0 = np.repeat([0, 1], num_frames // 2)
+    y[0] = means[z0] + 0.5 * rng.standard_normal((num_frames, 2))
+    y[1] = means[0] + np.asarray(shift) + 0.5 * rng.standard_normal((num_frames, 2))
+    config = BPHMMConfig(num_features=2, emission=emission, ar_bias=emission == "ar",
+                         sequence_effects=C)
+    fam = sw.EmissionFamily(config)
+    data = sw.make_data(fam, jnp.asarray(y), jnp.ones((2, num_frames), bool))
+    cov = jnp.asarray(np.stack([0.25 * np.eye(2)] * 2))
+    if emission == "ar":  # y_t = 0 y_{t-1} + intercept: the same frames
+        coef = np.zeros((2, 2, 3))
+        coef[:, :, -1] = means
+        params = em.ARParams(jnp.asarray(coef), cov)
+    else:
+        params = em.GaussianParams(jnp.asarray(means), cov)
+    return fam, data, params, np.asarray(shift)
+
+
+@pytest.mark.parametrize("emission", ["gaussian", "ar"])
+def test_pseudo_prior_centres_on_the_sequences_own_frames(x64, emission):
+    """Sequence 1's version of state 0 sits 5 sds from the shared mean: the pseudo-prior of
+    its offset is centred there (within a few standard errors of its 60 frames' mean), with
+    a precision of the order of those frames' count; the prior N(0, cov / c) is not."""
+    fam, data, params, shift = _pseudo_problem(emission)
+    loc, prec = fam.offset_pseudo_prior(params, data, C)
+    frames = np.asarray(data.y[1, 1:])  # the VAR's first frame has no lag
+    np.testing.assert_allclose(np.asarray(loc[1, 0]), frames.mean(0), atol=0.25)
+    assert 20 < float(prec[1, 0]) < 61
+    assert np.linalg.norm(np.asarray(loc[1, 0]) - shift) < 0.3
+
+
+def test_pseudo_prior_log_on_ratio_is_prior_over_pseudo_prior(x64):
+    """offset_log_on_ratio is log N(o; 0, cov / c) - log N(o; loc, cov / prec) at each pair's
+    offset (scipy), and the off pairs' offsets of draw_emission follow N(loc, cov / prec)."""
+    fam, data, params, _ = _pseudo_problem("gaussian")
+    rng = np.random.default_rng(1)
+    offsets = jnp.asarray(rng.normal(size=(2, 2, 2)))
+    emission = sw.OffsetParams(params, offsets, jnp.asarray(C))
+    ratio = np.asarray(fam.offset_log_on_ratio(emission, data))
+    loc, prec = (np.asarray(a) for a in fam.offset_pseudo_prior(params, data, C))
+    for i in range(2):
+        for k in range(2):
+            cov = np.asarray(params.cov[k])
+            o = np.asarray(offsets[i, k])
+            want = (sps.multivariate_normal(np.zeros(2), cov / C).logpdf(o)
+                    - sps.multivariate_normal(loc[i, k], cov / prec[i, k]).logpdf(o))
+            np.testing.assert_allclose(ratio[i, k], want, rtol=1e-9)
+    # The off pair's offset of draw_emission (sequence 1, feature 1), whitened by the
+    # pseudo-prior at each draw's own shared parameters, is N(0, I).
+    features = jnp.asarray([[True, True], [True, False]])
+    z = jnp.zeros((2, data.y.shape[1]), jnp.int32)
+    prior = fam.prior(data, 2)
+
+    def whitened(key):
+        drawn = fam.draw_emission(key, prior, data, z, 2, features=features)[0]
+        loc, prec = fam.offset_pseudo_prior(drawn.params, data, C)
+        chol = jnp.linalg.cholesky(drawn.params.cov[1])
+        return jnp.linalg.solve(chol, drawn.offsets[1, 1] - loc[1, 1]) * jnp.sqrt(prec[1, 1])
+
+    num = 4000
+    x = np.asarray(jax.vmap(whitened)(jax.random.split(jax.random.PRNGKey(2), num)))
+    assert np.all(np.abs(x.mean(0)) < 4.5 / np.sqrt(num)), x.mean(0)
+    np.testing.assert_allclose(np.var(x, 0), 1.0, rtol=4.5 * np.sqrt(2 / num))
+
+
+def test_flips_adopt_a_shared_state_at_a_personal_posture():
+    """Sequence 1 has only state 1 on, a wide state (covariance 16x state 0's) centred on its
+    frames by its offset, though its frames are state 0's at another posture (5 sds away):
+    switching state 0 on for it gains about 110 nats with an offset at the posture, and loses
+    thousands with one from the offsets' prior. Feature flips with the pseudo-prior do it;
+    with the prior's draws they almost never do (a draw must land within the posture)."""
+    fam, data, params, _ = _pseudo_problem("gaussian")
+    params = params._replace(cov=jnp.asarray(np.stack([0.25 * np.eye(2), 4.0 * np.eye(2)])))
+    own = jnp.mean(data.y[1], 0) - params.mean[1]  # sequence 1's offset of state 1
+    f = jnp.asarray([[True, True], [False, True]])
+    eta = jnp.ones((2, 2, 2)) + 9.0 * jnp.eye(2)
+    omega = jnp.asarray([0.5, 0.5])
+
+    def switched_on(key, pseudo):
+        k_off, k_flip = jax.random.split(key)
+        if pseudo:
+            loc, prec = fam.offset_pseudo_prior(params, data, C)
+            off = sw._normal_draw(k_off, loc, params.cov, prec)
+        else:
+            off = jax.random.normal(k_off, (2, 2, 2)) * jnp.sqrt(0.25 / C)
+        emission = sw.OffsetParams(params, off.at[1, 1].set(own), jnp.asarray(C))
+        ll_t = jnp.swapaxes(fam.state_log_likelihood(emission, data.y, data.mask), 0, 1)
+        cur = sw.marginal(f, eta, ll_t)
+        ratio = fam.offset_log_on_ratio(emission, data) if pseudo else None
+        f_new, *_ = sw.update_features(k_flip, f, cur, omega, eta, ll_t,
+                                         log_on_ratio=ratio)
+        return f_new[1, 0]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 200)
+    with_pseudo = np.mean(np.asarray(jax.vmap(lambda k: switched_on(k, True))(keys)))
+    with_prior = np.mean(np.asarray(jax.vmap(lambda k: switched_on(k, False))(keys)))
+    assert with_pseudo > 0.9 and with_prior < 0.05, (with_pseudo, with_prior)
+
+
+@pytest.mark.slow  # about 4 minutes: L = 30 features make each sweep slow
+def test_geweke_at_the_pipelines_configuration():
+    """The sampler the pipeline runs (inference.pipeline.bp_config_of at the default scale,
+    with the concentration it chose, c = 0.05): L = 30, so the likelihood cache holds only the
+    used features' columns and the forward passes run over each sequence's active features;
+    the default split proposal (no run allocation), two re-splits, births with offsets, the
+    pseudo-prior flips. Only the prior's covariance is fixed (prior_cov_from="fixed"), since
+    Geweke's test redraws the data and a prior set from the data would move with it."""
+    from inference.pipeline.settings import scale_settings
+    from inference.pipeline.states import bp_config_of
+
+    s = scale_settings("default")
+    s["sequence_effects"] = 0.05
+    config = bp_config_of(s).replace(prior_cov_from="fixed")
+    assert (config.num_features, config.split_merge_max_runs, config.num_resplits) == (30, 0, 2)
+    assert sw._refresh_widths(config.num_features, False) and sw._compact_widths(
+        config.num_features), "the cache and compact paths are not the kernel under test"
+    def statistics(values, y):  # c is fixed: no sequence_effects site
+        return _offset_statistics({**values, "sequence_effects": jnp.ones(())}, y)[:-1]
+
+    prior_stats, chain_stats = run_geweke(config, num_iter=3000, num_prior=3000, seed=4,
+                                          masked=True, statistics=statistics)
+    assert np.isfinite(chain_stats).all()
+    names = STAT_NAMES + ("offset_mean", "offset_abs")
+    z = geweke_zscores(prior_stats, chain_stats)
+    bad = {n: round(float(v), 2) for n, v in zip(names, z) if abs(v) > 4.5}
+    assert not bad, f"Geweke z-scores beyond 4.5: {bad}"

@@ -33,6 +33,7 @@ from models.emissions.wishart import (
     logdet_chol,
     mvn_logpdf_resid,
     outer,
+    state_weights,
     sym,
 )
 from models.validation import check_finite, check_int
@@ -235,9 +236,10 @@ def _point(post: NIW) -> GaussianParams:
 
 @partial(jax.jit, static_argnames=("num_states",))
 def sequence_stats(y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
-    """Per-sequence statistics ``[N, K, ...]`` of each state's observed frames."""
+    """Per-sequence statistics ``[N, K, ...]`` of each state's observed frames; ``z`` int
+    labels ``[N, T]``, or float weights ``[N, T, K]`` of each frame in each state."""
     y = jnp.where(mask[..., None], y, 0)
-    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * mask[..., None]  # [N, T, K]
+    w = state_weights(z, num_states, y.dtype) * mask[..., None]  # [N, T, K]
     return GaussianStats(jnp.sum(w, axis=1), jnp.einsum("ntk,ntd->nkd", w, y, precision=HIGHEST),
                          jnp.einsum("ntk,ntd,nte->nkde", w, y, y, precision=HIGHEST))
 
@@ -366,6 +368,10 @@ class GaussianFamily:
                     concentration) -> Array:
         """``[N, K, D]`` offsets from their conditional given the parameters and the frames."""
         return offset_draw(key, params, seq, concentration)
+
+    def offset_residuals(self, params: GaussianParams, y: Array, mask: Array) -> Array:
+        """``[N, T, K, D]`` residuals ``y_t - mean_k``, whose mean an offset shifts."""
+        return jnp.where(mask[..., None], y, 0)[:, :, None, :] - params.mean
 
     def offset_log_likelihood(self, params: GaussianParams, offsets: Array, y: Array,
                               mask: Array) -> Array:

@@ -41,6 +41,7 @@ from models.emissions.wishart import (
     label_weighted_sums,
     log_marginal_iw_part,
     logdet_chol,
+    state_weights,
     swap,
     sym,
 )
@@ -339,10 +340,11 @@ class ARSequenceStats(NamedTuple):
 @partial(jax.jit, static_argnames=("num_states", "order", "bias"))
 def sequence_stats(y: Array, mask: Array, z: Array, num_states: int, order: int,
                    bias: bool) -> ARSequenceStats:
-    """Per-sequence statistics of each state's usable frames (:func:`ar_mask`)."""
+    """Per-sequence statistics of each state's usable frames (:func:`ar_mask`); ``z`` int
+    labels ``[N, T]``, or float weights ``[N, T, K]`` of each frame in each state."""
     y = jnp.where(mask[..., None], y, 0)
     x = _lagged_design(y, order, bias)
-    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * _ar_mask(mask, order)[..., None]
+    w = state_weights(z, num_states, y.dtype) * _ar_mask(mask, order)[..., None]
 
     def sums(a, b):
         return jnp.einsum("ntk,nti,ntj->nkij", w, a, b, precision=HIGHEST)
@@ -388,6 +390,15 @@ def offset_draw(key: Array, params: ARParams, seq: ARSequenceStats, concentratio
     chol = jnp.linalg.cholesky(params.cov)
     return loc + jnp.einsum("kij,nkj->nki", chol, eps, precision=HIGHEST) / jnp.sqrt(
         prec)[..., None]
+
+
+@partial(jax.jit, static_argnames=("order", "bias"))
+def offset_residuals(params: ARParams, y: Array, mask: Array, order: int, bias: bool) -> Array:
+    """``[N, T, K, D]`` residuals ``y_t - coef_k x_t`` of every frame under every state (zero
+    where masked), whose mean the state's intercept offset shifts."""
+    y = jnp.where(mask[..., None], y, 0)
+    x = _lagged_design(y, order, bias)
+    return y[:, :, None, :] - jnp.einsum("kdp,ntp->ntkd", params.coef, x, precision=HIGHEST)
 
 
 def with_offsets(coef: Array, offsets: Array) -> Array:
@@ -519,6 +530,10 @@ class VARFamily:
                               mask: Array) -> Array:
         """`[N, T, K]` frame log-likelihoods with sequence offsets."""
         return offset_log_likelihood(params, offsets, y, mask, self.order, self.bias)
+
+    def offset_residuals(self, params: ARParams, y: Array, mask: Array) -> Array:
+        """``[N, T, K, D]`` residuals ``y_t - coef_k x_t``, whose mean an offset shifts."""
+        return offset_residuals(params, y, mask, self.order, self.bias)
 
     def sequence_prior(self, prior: MNIW, concentration) -> MNIW:
         """The prior of one sequence's own parameters (shared ones plus its offset)."""
