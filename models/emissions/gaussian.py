@@ -33,7 +33,6 @@ from models.emissions.wishart import (
     logdet_chol,
     mvn_logpdf_resid,
     outer,
-    state_weights,
     sym,
 )
 from models.validation import check_finite, check_int
@@ -236,10 +235,9 @@ def _point(post: NIW) -> GaussianParams:
 
 @partial(jax.jit, static_argnames=("num_states",))
 def sequence_stats(y: Array, mask: Array, z: Array, num_states: int) -> GaussianStats:
-    """Per-sequence statistics ``[N, K, ...]`` of each state's observed frames; ``z`` int
-    labels ``[N, T]``, or float weights ``[N, T, K]`` of each frame in each state."""
+    """Per-sequence statistics ``[N, K, ...]`` of each state's observed frames."""
     y = jnp.where(mask[..., None], y, 0)
-    w = state_weights(z, num_states, y.dtype) * mask[..., None]  # [N, T, K]
+    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * mask[..., None]  # [N, T, K]
     return GaussianStats(jnp.sum(w, axis=1), jnp.einsum("ntk,ntd->nkd", w, y, precision=HIGHEST),
                          jnp.einsum("ntk,ntd,nte->nkde", w, y, y, precision=HIGHEST))
 

@@ -41,7 +41,6 @@ from models.emissions.wishart import (
     label_weighted_sums,
     log_marginal_iw_part,
     logdet_chol,
-    state_weights,
     swap,
     sym,
 )
@@ -340,11 +339,10 @@ class ARSequenceStats(NamedTuple):
 @partial(jax.jit, static_argnames=("num_states", "order", "bias"))
 def sequence_stats(y: Array, mask: Array, z: Array, num_states: int, order: int,
                    bias: bool) -> ARSequenceStats:
-    """Per-sequence statistics of each state's usable frames (:func:`ar_mask`); ``z`` int
-    labels ``[N, T]``, or float weights ``[N, T, K]`` of each frame in each state."""
+    """Per-sequence statistics of each state's usable frames (:func:`ar_mask`)."""
     y = jnp.where(mask[..., None], y, 0)
     x = _lagged_design(y, order, bias)
-    w = state_weights(z, num_states, y.dtype) * _ar_mask(mask, order)[..., None]
+    w = jax.nn.one_hot(z, num_states, dtype=y.dtype) * _ar_mask(mask, order)[..., None]
 
     def sums(a, b):
         return jnp.einsum("ntk,nti,ntj->nkij", w, a, b, precision=HIGHEST)

@@ -169,13 +169,6 @@ def check_z(z, shape, num_states: int, mask) -> Array:
 # Frame densities and statistics
 
 
-def state_weights(z, num_states, dtype):
-    """[N, T, K] weights of each frame in each state: one-hot of int labels, or given."""
-    if jnp.issubdtype(z.dtype, jnp.integer):
-        return jax.nn.one_hot(z, num_states, dtype=dtype)
-    return z.astype(dtype)
-
-
 def mvn_logpdf_resid(resid: Array, cov: Array) -> Array:
     """log N(resid; 0, cov) for resid[N, T, D] and one cov[D, D]."""
     n, t, d = resid.shape
