@@ -209,9 +209,9 @@ class BPHMMGibbs(MCMCKernel):
         values = state.z
         if self.config.sequence_effects is not None:
             emission = self._emission(values)
-            fam = self._family.with_concentration(emission.concentration)
-            draw = fam.offset_pseudo_draw(jax.random.fold_in(state.rng_key, 1), emission.params,
-                                          data, emission.concentration)
+            draw = self._family.offset_pseudo_draw(jax.random.fold_in(state.rng_key, 1),
+                                                   emission.params, data,
+                                                   emission.concentration)
             on = values["features"].astype(bool)[..., None]
             values = {**values, "emission_offsets": jnp.where(on, emission.offsets, draw)}
         gs = self._to_sweep(values, data)

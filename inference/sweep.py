@@ -946,8 +946,8 @@ def refresh(state: GibbsState, data: SweepData, fam: EmissionFamily, *,
     if compact is None:
         compact = not batched
     if isinstance(state.emission, OffsetParams):
-        state = state._replace(offset_log_ratio=fam.with_concentration(
-            state.emission.concentration).offset_log_on_ratio(state.emission, data, pseudo))
+        state = state._replace(
+            offset_log_ratio=fam.offset_log_on_ratio(state.emission, data, pseudo))
     ll_t = log_lik_columns(fam, state.emission, jnp.any(state.features, 0), data,
                            _refresh_widths(state.features.shape[1], batched))
     return state._replace(log_lik=ll_t, log_marginal=marginal(
