@@ -61,7 +61,7 @@ def main(argv=None):
         standardiser, params = certificate_coverage.fixed_model(jax.random.PRNGKey(args.seed),
                                                                 config, s["model_frames"])
         labels = np.arange(len(driving.BEHAVIOURS))
-        annotated, num_log = s["calibration_epochs"], 1000
+        annotated, num_log = 2 * s["adapt_epochs"], 1000
         keys = list(jax.random.split(jax.random.PRNGKey(7 + args.seed), 16))
     else:
         s = pipeline.scale_settings("default")
@@ -79,7 +79,7 @@ def main(argv=None):
                                            demos.mask, len(driving.BEHAVIOURS))
         params = pipeline.learned_gaussians(fit, bp_config, y, demos.mask, seg, persistent,
                                             block_frames=s["block_frames"])
-        annotated, num_log = s["calibration_epochs"], 4000
+        annotated, num_log = 2 * s["adapt_epochs"], 4000
         keys = [run_keys["log"], *jax.random.split(jax.random.PRNGKey(123), 7)]
     half = annotated // 2
     totals = dict.fromkeys(VARIANTS, 0)

@@ -82,7 +82,7 @@ def main(argv=None):
     y, standardiser = standardise(demos.y, demos.mask)
     y = np.where(demos.mask[..., None], y, 0.0)
     nb = len(driving.BEHAVIOURS)
-    m = s["calibration_epochs"]
+    m = 2 * s["adapt_epochs"]
     log = driving.interaction_log(keys["log"], config, m + s["num_epochs"])
     frames = standardiser.transform(log.frames)
 

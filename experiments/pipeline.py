@@ -12,12 +12,15 @@ Testbed run (`run_pipeline`, the stages of `inference.pipeline.STAGES`, drawn as
 averages and its persistent states (`inference.pipeline.fit_states`); labels by the
 Hungarian match to the true behaviours (standing in for the paper's human supervisor; written
 to `figures/pipeline_labels.json`, which a user can edit and pass back with `--labels`); the
-ML rule's confusion matrix through the labels; one session whose first `calibration_epochs`
-epochs are annotated (half adapt the decoder to the driver, half bound its errors) and the
-rest is the log, decoded and counted; the PAC report; planning on the learned model; the
-planned policy evaluated on the true model (V^f against V^g), the sound certificate
-(`inference.certificate`) beside the naive one and the factored counts, and `truth_checks`,
-each claim and each set checked against the testbed's truth.
+ML rule's confusion matrix through the labels; one session of a new driver: a scripted,
+annotated calibration (`adapt_epochs` adapt the decoder to the driver, then at least
+`calibration_per_stratum` epochs of each behaviour held and entered by a switch bound its
+confusions) and the log, each epoch decoded from its own frames, and counted; the PAC report;
+planning on the learned model; the planned policy evaluated on the true model (V^f against
+V^g), the sound certificate (`inference.certificate`: the declared structure, human factor
+pooled over lanes, the rest known) beside the unstructured one (joint counts), the naive one
+and the plan on the structure's estimate, and `truth_checks`, each claim and each set checked
+against the testbed's truth.
 Outputs: `segmentation`, `mcmc_diagnostics` and `pipeline` (PNG + JSON each).
 
 With `--data FILE` (`run_data`) the library's `inference.pipeline.learn_pomdp` runs on a
@@ -64,9 +67,11 @@ from inference.pipeline import (
     learn_pomdp,
     left_out_states,
     load_labels,
+    ml_confusion,
     naive_certificate,
     observation_stage,
     pac_stage,
+    product_E_set,
     report_stage,
     scale_settings,
     select_sequence_effects,
@@ -74,7 +79,6 @@ from inference.pipeline import (
 )
 from inference.pipeline.testbed import (
     RUN_KEYS,
-    calibration_stage,
     hungarian_labels,
     measured_confusion,
     truth_in_set,
@@ -140,26 +144,42 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                                                     block_frames=s["block_frames"])
     share = np.array([np.mean(segmentation[demos.mask] == k) for k in persistent])
     # The POMDP lives on the designer's behaviours: a decode is read through the labels.
-    E_L, E_L_lo, E_L_hi = (label_confusion(M, labels, share, nb) for M in (E_D, E_D_lo, E_D_hi))
+    E_P = label_confusion(E_D, labels, share, nb)  # the paper's E: the learned Gaussians
     C = measured_confusion(keys["truth"], params, standardiser, nb, s["truth_samples"], config)
-    C_L = C @ np.eye(nb)[labels]  # P(decoded label | true behaviour): the true E
+    C_pop = C @ np.eye(nb)[labels]  # P(decoded label | true behaviour) for a new driver
     report_stage("observation function", t0)
 
-    # One session: its first epochs are annotated (calibration), the rest is the log.
-    m = s["calibration_epochs"]
-    log = driving.interaction_log(keys["log"], config, m + s["num_epochs"])
+    # One session: a scripted, annotated calibration of the log's driver, then the log.
+    log = driving.interaction_log(keys["log"], config, s["num_epochs"])
+    calib_session = driving.calibration_session(
+        jax.random.fold_in(keys["calib"], 1), log.offsets, s["calibration_per_stratum"], config,
+        lead_in=s["adapt_epochs"])
     nl, ne, na = config.num_lanes, 2, len(driving.ACTIONS)
     budget = certificate.split_budget(1.0 - DELTA)
-    session = session_stage(log, standardiser, params, labels, nb, m, nl, ne, na, budget)
+    # Declared structure: the lane and front-vehicle dynamics are the designer's
+    # (models.driving.environment_factor), and what the driver does next does not depend on
+    # the lane (x = lane * 2 + front pooled by front).
+    known, pool = driving.environment_factor(config), np.arange(nl * ne) % ne
+    session = session_stage(log, calib_session, standardiser, params, labels, nb, nl, ne, na,
+                            budget, adapt_epochs=s["adapt_epochs"], known=known, pool=pool)
     decoded, decodable = session["decoded"], session["decodable"]
     states, p_bar, p_label = session["states"], session["p_bar"], session["p_label"]
     counts, T_set, contamination = session["counts"], session["T_set"], session["contamination"]
-    calibration = calibration_stage(keys["calib"], params, standardiser, labels,
-                                    s["calibration_frames"], config)
-    E_set_D = certificate.observation_confidence_set(*calibration, nb, nb,
-                                                     budget["observations"])
-    live = decodable[m:]
-    decode_accuracy = float(np.mean(decoded[m:][live] == log.behaviour[m:][live]))
+    # The same log without the declared structure: joint counts, per-row slack.
+    _, T_set_joint, _ = certificate.log_transition_confidence_set(
+        states, log.actions, decodable, nb, nl * ne, na, session["bounds"],
+        delta_transitions=budget["transitions"], delta_contamination=budget["contamination"])
+    E_set_D = session["E_set"]
+    # The robot observes this driver through the decoder adapted to it: the planning model's E
+    # is that decoder's Monte Carlo confusion (the paper's method), and the true E is that
+    # decoder on the driver's settled frames.
+    adapted = session["params"]
+    E_A, E_A_lo, E_A_hi = ml_confusion(jax.random.fold_in(keys["obs"], 1), adapted,
+                                       s["mc_samples"])
+    E_L, E_L_lo, E_L_hi = (label_confusion(M, labels, share, nb) for M in (E_A, E_A_lo, E_A_hi))
+    C_L = measured_confusion(jax.random.fold_in(keys["truth"], 1), adapted, standardiser, nb,
+                             s["truth_samples"], config, offsets=log.offsets) @ np.eye(nb)[labels]
+    decode_accuracy = float(np.mean(decoded[decodable] == log.behaviour[decodable]))
     report_stage("transitions counted", t0)
 
     truth = driving.decision_model(config)
@@ -172,7 +192,12 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     learned = POMDP(T=T_hat, E=product_observation(E_L, nl, ne), R=truth.R, b0=truth.b0)
     plan = planning.optimal_policy(learned, H, "point_based", key=keys["plan"],
                                    num_beliefs=s["num_beliefs"], **PLAN_SEARCH)
-    graph = robust.policy_graph_from_alpha_policy(plan.policy)
+    # The policy deployed: the planner's graph with the branches it never reached sent to the
+    # best guaranteed continuation in the sound sets (the same value on the learned model).
+    E_set = product_E_set(E_set_D, nl, ne)
+    graph = robust.complete_branches(robust.policy_graph_from_alpha_policy(plan.policy),
+                                     T_set.lower, T_set.upper, E_set.lower, E_set.upper,
+                                     truth.R, truth.b0, model=(learned.T, learned.E))
     report_stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}) on the learned "
                  f"model", t0)
 
@@ -184,29 +209,28 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
     v_g_lower, v_g_upper = float(plan_true.value), float(plan_true.upper)
     sound = certify_stage(graph, T_set, E_set_D, truth.R, truth.b0, H, nl, ne, budget,
                           plan.upper - plan.value, T_hat)
+    unstructured = certify_stage(graph, T_set_joint, E_set_D, truth.R, truth.b0, H, nl, ne,
+                                 budget, plan.upper - plan.value, T_hat)
     naive = naive_certificate(graph, box, E_L_lo, E_L_hi, truth.R, truth.b0, H, nl, ne)
     report_stage("evaluated on the true model", t0)
 
-    # Item 4: count only the human's factor, with the testbed's known lane and front-vehicle
-    # dynamics (an alternative to the joint counts, at the same confidence).
-    known = driving.environment_factor(config)
-    _, T_set_f, _ = certificate.log_transition_confidence_set(
-        states[m:], log.actions[m:], decodable[m:], nb, nl * ne, na, p_label,
-        delta_transitions=budget["transitions"], delta_contamination=budget["contamination"],
-        known=known)
-    T_hat_f = certificate.factored_estimate(counts, known, nb)
+    # Item 4: plan on the declared structure's estimate (the human factor counted, pooled over
+    # lanes; the rest known) and certify that policy in the same set.
+    T_hat_f = certificate.factored_estimate(counts, known, nb, pool=pool)
     plan_f = planning.optimal_policy(POMDP(T=T_hat_f, E=learned.E, R=truth.R, b0=truth.b0), H,
                                      "point_based", key=keys["plan"],
                                      num_beliefs=s["num_beliefs"], **PLAN_SEARCH)
-    graph_f = robust.policy_graph_from_alpha_policy(plan_f.policy)
+    graph_f = robust.complete_branches(robust.policy_graph_from_alpha_policy(plan_f.policy),
+                                       T_set.lower, T_set.upper, E_set.lower, E_set.upper,
+                                       truth.R, truth.b0, model=(T_hat_f, learned.E))
     v_f_f = robust.policy_graph_value(graph_f, true_eval.T, true_eval.E, truth.R, truth.b0)
     factored = {
-        "description": "human factor H(d' | d, lane, front, a) counted; lane and front-vehicle "
-                       "dynamics known (models.driving.environment_factor); an alternative to "
-                       "the joint counts at the same confidence, not both at once",
+        "description": "planned on the declared structure's estimate: human factor "
+                       "H(d' | d, front, a) counted (pooled over lanes), lane and "
+                       "front-vehicle dynamics known (models.driving.environment_factor)",
         "V_f_learned_model": float(plan_f.value), "V_learned_model_upper": float(plan_f.upper),
         "V_f_true": v_f_f,
-        "certificate": certify_stage(graph_f, T_set_f, E_set_D, truth.R, truth.b0, H, nl, ne,
+        "certificate": certify_stage(graph_f, T_set, E_set_D, truth.R, truth.b0, H, nl, ne,
                                      budget, plan_f.upper - plan_f.value, T_hat_f),
     }
     support = truth.T > 0
@@ -235,7 +259,9 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "behaviours_without_state": [driving.BEHAVIOURS[b] for b in range(nb)
                                      if b not in set(labels.tolist())],
         "epoch_decode_accuracy": decode_accuracy,
-        "num_epochs": s["num_epochs"], "calibration_epochs": m,
+        "num_epochs": s["num_epochs"],
+        "calibration_epochs_per_stratum": {"held": session["calibration_epochs_per_stratum"][0],
+                                           "switch": session["calibration_epochs_per_stratum"][1]},
         "unvisited_pairs": int(estimate.unvisited.sum()),
         "unvisited_rows_planned_as": "uniform", "confidence_set": box.method + " + Bonferroni",
         "num_pairs": int(estimate.unvisited.size),
@@ -243,9 +269,14 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "median_visits": float(np.median(estimate.visits)),
         "observation": {
             "mc_samples_per_state": s["mc_samples"], "E_learned": E_L,
+            "E_learned_new_driver": E_P,
+            "E_learned_is": "the ML rule with the learned Gaussians adapted to the session's "
+                            "driver (Monte Carlo); E_learned_new_driver: the learned Gaussians",
             "E_learned_states": E_D, "E_measured_on_truth": C_L,
             "E_calibration_lower": E_set_D.lower, "E_calibration_upper": E_set_D.upper,
-            "calibration_frames_per_behaviour": s["calibration_frames"],
+            "E_new_driver_on_truth": C_pop,
+            "E_observed_frames": "the last observed frame of each epoch, ML rule",
+            "calibration_frames_per_behaviour": E_set_D.counts.sum(axis=1),
         },
         "certified_epsilon_paper_theorem2": certified.epsilon["paper"],
         "certified_epsilon": dict(certified.epsilon),
@@ -258,8 +289,13 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
                         "decoder_error_upper_per_behaviour": p_label,
                         "decoder_errors_in_calibration": session["calibration_errors"],
                         "decoder_adapted_on_epochs": session["adapted_epochs"],
-                        "contamination_max": int(contamination.max(initial=0)),
-                        "contamination_per_group": contamination},
+                        "decoder_pair_upper": session["bounds"].pair_upper,
+                        "structure": "human factor pooled over lanes; lane and front-vehicle "
+                                     "dynamics known",
+                        "contamination_max": int(contamination.count.max(initial=0)),
+                        "contamination_visit_slack": contamination.visit,
+                        "contamination_count_slack": contamination.count},
+        "certificate_unstructured": unstructured,
         "naive_certificate": naive,
         "factored": factored,
     }
@@ -283,13 +319,15 @@ def run_pipeline(*, scale: str = "default", seed: int = 0, labels_path: Path | N
         "counted_impossible_transitions": int(counts[T_true == 0].sum()),
         "max_abs_T_error": float(np.append(np.abs(estimate.T_hat - T_true)[visited], 0.0).max()),
         "max_abs_E_difference": float(np.max(np.abs(E_L - C_L))),
-        # Joint against factored counts, side by side (item 4).
+        # The declared structure against the joint counts, side by side.
         "mean_T_set_width_on_support": float(np.mean((T_set.upper - T_set.lower)[support])),
-        "factored_mean_T_set_width_on_support": float(np.mean(
-            (T_set_f.upper - T_set_f.lower)[support])),
+        "unstructured_mean_T_set_width_on_support": float(np.mean(
+            (T_set_joint.upper - T_set_joint.lower)[support])),
+        "unstructured_T_inside_set": bool(np.all((T_set_joint.lower - 1e-12 <= T_true)
+                                                 & (T_true <= T_set_joint.upper + 1e-12))),
+        "V_f_inside_unstructured": bool(unstructured["value_lower"] - 1e-6 <= v_f
+                                        <= unstructured["value_upper"] + 1e-6),
         "factored_max_abs_T_error": float(np.max(np.abs(T_hat_f - T_true))),
-        "factored_T_inside_set": bool(np.all((T_set_f.lower - 1e-12 <= T_true)
-                                             & (T_true <= T_set_f.upper + 1e-12))),
         "factored_V_f_inside_certificate": bool(
             factored["certificate"]["value_lower"] - 1e-6 <= v_f_f
             <= factored["certificate"]["value_upper"] + 1e-6),
@@ -325,12 +363,15 @@ def print_table(report) -> None:
         ("certified loss bound", f"{cert['loss_bound']:.4f}"),
         ("naive [V_lower, V_upper]", f"[{naive['value_lower']:.4f}, "
                                      f"{naive['value_upper']:.4f}]"),
-        ("factored counts: certificate",
+        ("unstructured (joint counts) certificate",
+         f"[{report['certificate_unstructured']['value_lower']:.4f}, "
+         f"{report['certificate_unstructured']['value_upper']:.4f}]"),
+        ("plan on the structure: certificate",
          f"[{fact['value_lower']:.4f}, {fact['value_upper']:.4f}], loss bound "
          f"{fact['loss_bound']:.4f}"),
-        ("mean T-set width, joint / factored",
+        ("mean T-set width, structured / joint",
          f"{checks.get('mean_T_set_width_on_support', float('nan')):.4f} / "
-         f"{checks.get('factored_mean_T_set_width_on_support', float('nan')):.4f}"),
+         f"{checks.get('unstructured_mean_T_set_width_on_support', float('nan')):.4f}"),
         ("certified eps, Theorem 2 (paper)", f"{report['certified_epsilon_paper_theorem2']:.4g}"),
     ]
     width = max(len(r[0]) for r in rows)

@@ -70,7 +70,7 @@ def table(data: dict) -> str:
         ("E learned: smallest diagonal entry, largest off-diagonal",
          f"{min(E[i][i] for i in range(len(E))):.3f}, "
          f"{max(E[i][j] for i in range(len(E)) for j in range(len(E)) if i != j):.3f}"),
-        ("E on true frames (the truth): smallest diagonal entry",
+        ("E on the session driver's frames (the truth): smallest diagonal entry",
          f"{min(C[i][i] for i in range(len(C))):.3f}"),
         ("V^f on the learned model (point-based upper bound)",
          f"{p['V_f_learned_model']:.3f} ({p['V_learned_model_upper']:.3f})"),
@@ -82,7 +82,10 @@ def table(data: dict) -> str:
          f"**{_interval(cert['value_lower'], cert['value_upper'])}** (contains V^f: "
          f"{checks.get('V_f_inside_certificate')})"),
         ("certified loss bound", f"{cert['loss_bound']:.3f}"),
-        ("the same with factored counts (known lane and front dynamics)",
+        ("the same without the declared structure (joint counts)",
+         _interval(p["certificate_unstructured"]["value_lower"],
+                   p["certificate_unstructured"]["value_upper"])),
+        ("a policy planned on the declared structure's estimate: its certificate",
          f"{_interval(fact['value_lower'], fact['value_upper'])}, loss bound "
          f"{fact['loss_bound']:.3f}"),
         ("naive certificate (decoded states taken as true)",
@@ -97,11 +100,13 @@ def table(data: dict) -> str:
         s, n = summ["sound"], summ["naive"]
         rows.append((f"coverage study, {size} logged epochs, {summ['repetitions']} repetitions: "
                      f"sound / naive coverage (stated {cov['stated_confidence']}); "
-                     f"their sets holding the true T and E",
+                     f"their sets holding the true T and E; median width and loss bound",
                      f"{s['coverage']:.3f} {_interval(*s['coverage_interval'])} / "
                      f"{n['coverage']:.3f} {_interval(*n['coverage_interval'])}; sound "
                      f"{s['T_inside_set']:.2f}, {s['E_inside_set']:.2f}, naive "
-                     f"{n['T_inside_set']:.2f}, {n['E_inside_set']:.2f}"))
+                     f"{n['T_inside_set']:.2f}, {n['E_inside_set']:.2f}; sound "
+                     f"{s['median_width']:.2f}, {s['median_loss_bound']:.2f}, naive "
+                     f"{n['median_width']:.2f}, {n['median_loss_bound']:.2f}"))
     lines = ["| quantity | value |", "|---|---|"]
     lines += [f"| {name} | {value} |" for name, value in rows]
     return "\n".join(lines)

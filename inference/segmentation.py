@@ -137,7 +137,11 @@ def decode_epochs(y: Float[ArrayLike, "E F D"], mask: Bool[ArrayLike, "E F"],
     (self-transition `stay`, default 1 - 1 / F: runs of an epoch on average; uniform
     elsewhere) is read at each epoch's last frame, the pose the driver holds when the decision
     is made. "end" is what a switch epoch needs when travel between poses takes most of the
-    epoch: its summed frames belong mostly to the previous pose.
+    epoch: its summed frames belong mostly to the previous pose. rule "epoch_end": the same
+    path, but each epoch alone (started afresh at its first frame), so an epoch's decode
+    depends on its own frames only and one epoch's error cannot spread to its neighbours, as
+    a path through the whole session lets it (what the certificate's counting decoder needs:
+    `inference.certificate`, assumption A2).
 
     Args: y `[E, F, D]` (E epochs of F frames, already in the model's units, e.g. standardised),
     mask bool `[E, F]`, params `models.emissions.GaussianParams` of K states. Returns int32[E];
@@ -152,7 +156,7 @@ def decode_epochs(y: Float[ArrayLike, "E F D"], mask: Bool[ArrayLike, "E F"],
     ll = gaussian_log_likelihood(params, jnp.asarray(y), jnp.asarray(mask))  # [E, F, K]
     if rule == "sum":
         decoded = np.asarray(jnp.argmax(ll.sum(axis=1), axis=-1)).astype(np.int32)
-    elif rule == "end":
+    elif rule in ("end", "epoch_end"):
         from inference.hmm import viterbi
 
         num_epochs, frames, K = ll.shape
@@ -163,11 +167,15 @@ def decode_epochs(y: Float[ArrayLike, "E F D"], mask: Bool[ArrayLike, "E F"],
             return np.where(mask.any(axis=1), 0, MISSING).astype(np.int32)
         log_trans = np.full((K, K), np.log((1.0 - stay) / (K - 1)))
         np.fill_diagonal(log_trans, np.log(stay))
-        path = viterbi(jnp.full(K, -np.log(K)), jnp.asarray(log_trans),
-                       ll.reshape(1, num_epochs * frames, K),
-                       jnp.asarray(mask.reshape(1, -1)))
+        if rule == "end":
+            ll, path_mask = ll.reshape(1, num_epochs * frames, K), mask.reshape(1, -1)
+        else:  # one path per epoch; an epoch without frames gets a dummy one, read as MISSING
+            ll = jnp.where(jnp.asarray(mask)[..., None], ll, 0.0)
+            path_mask = mask | ~mask.any(axis=1, keepdims=True)
+        path = viterbi(jnp.full(K, -np.log(K)), jnp.asarray(log_trans), ll,
+                       jnp.asarray(path_mask))
         decoded = np.asarray(path).reshape(num_epochs, frames)[:, -1].astype(np.int32)
     else:
-        raise ValueError(f"rule must be 'sum' or 'end', got {rule!r}")
+        raise ValueError(f"rule must be 'sum', 'end' or 'epoch_end', got {rule!r}")
     return np.where(mask.any(axis=1), decoded, MISSING).astype(np.int32)
 

@@ -679,7 +679,7 @@ def _render(rng: np.random.Generator, behaviour_epochs: np.ndarray, num_frames: 
 
 
 def sample_frames(key, behaviour, num_frames: int, config: TestbedConfig = DEFAULT_CONFIG,
-                  ) -> np.ndarray:
+                  *, offsets=None) -> np.ndarray:
     """I.i.d. frames y [num_frames, 9] from `behaviour`'s steady-state frame distribution.
 
     `behaviour` is an index into BEHAVIOURS or its name. This is the stationary law of what the
@@ -688,7 +688,8 @@ def sample_frames(key, behaviour, num_frames: int, config: TestbedConfig = DEFAU
     law: every frame comes from a fresh driver (offsets drawn per frame, `_driver_offsets`), so
     the confusion matrix measured on these frames is the population average that a decoder
     faces with a new driver, not that of any one driver. In the "clean" profile the offsets
-    are zero and this is the old per-behaviour law, number for number.
+    are zero and this is the old per-behaviour law, number for number. With `offsets` ([6, 7],
+    e.g. `InteractionLog.offsets`) every frame is that driver's: its own confusion matrix.
     """
     if isinstance(behaviour, str):
         if behaviour not in BEHAVIOURS:
@@ -703,7 +704,10 @@ def sample_frames(key, behaviour, num_frames: int, config: TestbedConfig = DEFAU
     rng = streams(key, ("wobble", "noise", "offsets"))
     P, W = _pose_tables(config)
     z = rng["wobble"].standard_normal((num_frames, _NUM_POSE))
-    offsets = _driver_offsets(rng["offsets"], config, num_frames)[:, behaviour]
+    if offsets is None:
+        offsets = _driver_offsets(rng["offsets"], config, num_frames)[:, behaviour]
+    else:
+        offsets = np.asarray(offsets, np.float64)[behaviour]
     y = _markers(P[behaviour] + offsets + W[behaviour] * z, config)
     y += config.noise_std * rng["noise"].standard_normal(y.shape)
     return y.astype(_float_dtype())
@@ -838,3 +842,61 @@ def interaction_log(key, config: TestbedConfig = DEFAULT_CONFIG, num_epochs: int
         mask = ~missing.any(axis=-1).reshape(shape)
     return InteractionLog(states=states, behaviour=behaviour, lane=lane, front=front,
                           actions=actions, frames=frames, mask=mask, offsets=offsets)
+
+
+class CalibrationSession(NamedTuple):
+    """A scripted, annotated calibration session of one driver (numpy arrays).
+
+    behaviour [E] int32 (the pose the driver was asked to hold in each epoch), switch [E] bool
+    (the epoch's behaviour differs from the previous epoch's: its frames begin with travel),
+    frames [E, epoch_frames, 9] (one continuous recording cut into epochs; NaN at dropouts),
+    mask [E, epoch_frames].
+    """
+
+    behaviour: np.ndarray
+    switch: np.ndarray
+    frames: np.ndarray
+    mask: np.ndarray
+
+
+def calibration_script(rng: np.random.Generator, per_stratum: int, *, lead_in: int = 0,
+                       num_behaviours: int = len(BEHAVIOURS)) -> np.ndarray:
+    """A behaviour per epoch such that every (behaviour, switch) stratum has >= per_stratum
+    epochs after the first `lead_in` epochs.
+
+    Each epoch stays with probability 1/2, else switches to another behaviour uniformly at
+    random; epochs are added until the rarest stratum is full. The predecessors of a switch are
+    uniform over the other behaviours, whatever the log's transition law is.
+    """
+    per_stratum, lead_in = int(per_stratum), int(lead_in)
+    if per_stratum < 1 or lead_in < 0:
+        raise ValueError(f"per_stratum must be >= 1 and lead_in >= 0, got {per_stratum}, "
+                         f"{lead_in}")
+    counts = np.zeros((num_behaviours, 2), np.int64)
+    out = [int(rng.integers(num_behaviours))]
+    while len(out) <= lead_in or counts.min() < per_stratum:
+        prev = out[-1]
+        nxt = prev if rng.random() < 0.5 else int(
+            (prev + rng.integers(1, num_behaviours)) % num_behaviours)
+        out.append(nxt)
+        if len(out) > lead_in + 1:
+            counts[nxt, int(nxt != prev)] += 1
+    return np.asarray(out[1:], np.int32)
+
+
+def calibration_session(key, offsets, per_stratum: int = 500,
+                        config: TestbedConfig = DEFAULT_CONFIG, *,
+                        lead_in: int = 0) -> CalibrationSession:
+    """The driver with pose `offsets` ([6, 7], e.g. `InteractionLog.offsets`) performs a
+    scripted sequence of behaviours (`calibration_script`): >= `per_stratum` epochs of each
+    behaviour entered by a switch and as many held, after `lead_in` epochs (e.g. for adapting
+    a decoder to the driver)."""
+    rng = streams(key, ("script", "frames"))
+    behaviour = calibration_script(rng["script"], per_stratum, lead_in=lead_in)
+    y, missing = _render(rng["frames"], behaviour, behaviour.size * config.epoch_frames, config,
+                         np.asarray(offsets, np.float64))
+    shape = (behaviour.size, config.epoch_frames)
+    switch = np.r_[False, behaviour[1:] != behaviour[:-1]]
+    return CalibrationSession(behaviour=behaviour, switch=switch,
+                              frames=y.reshape(*shape, len(COORDS)).astype(_float_dtype()),
+                              mask=~missing.any(axis=-1).reshape(shape))

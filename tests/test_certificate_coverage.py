@@ -60,3 +60,36 @@ def test_workers_do_not_change_the_numbers(tmp_path, monkeypatch):
     one = certificate_coverage.run(scale="tiny", out_dir=tmp_path / "one", workers=1)
     two = certificate_coverage.run(scale="tiny", out_dir=tmp_path / "two", workers=2)
     assert json.loads(json.dumps(one["results"])) == json.loads(json.dumps(two["results"]))
+
+
+def test_the_study_measures_what_it_claims(tiny_study):
+    """The larger tiny size is decoded by simulation, the smaller from frames with the
+    simulation beside it; each repetition's E truth is its own driver's, and the errors'
+    autocorrelation is reported."""
+    data, _ = tiny_study
+    small, large = (data["results"][str(n)]["summary"] for n in data["sizes"])
+    assert not small["decodes_simulated"] and large["decodes_simulated"]
+    assert set(small["simulation_check"]) == {"decoded_errors", "simulated_errors"}
+    assert "simulation_check" not in large
+    for summary in (small, large):
+        assert -1 <= summary["error_autocorrelation"] <= 1
+        for name in ("sound", "naive"):
+            assert summary[name]["median_width"] >= 0 and "median_loss_bound" in summary[name]
+
+
+def test_simulated_decodes_follow_the_confusion_of_their_stratum():
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    confusion = np.zeros((2, 3, 3))
+    confusion[0] = np.eye(3)  # held epochs: always right
+    confusion[1] = [[0, 1, 0], [0, 0, 1], [1, 0, 0]]  # switch epochs: always the next label
+    behaviour = rng.integers(3, size=5000)
+    decoded = certificate_coverage.simulated_decodes(rng, behaviour, confusion)
+    switch = np.r_[False, behaviour[1:] != behaviour[:-1]]
+    assert np.array_equal(decoded[~switch], behaviour[~switch])
+    assert np.array_equal(decoded[switch], (behaviour[switch] + 1) % 3)
+    half = np.full((2, 3, 3), 0.0)
+    half[:, :, 0] = half[:, :, 1] = 0.5
+    got = certificate_coverage.simulated_decodes(rng, behaviour, half)
+    assert abs(np.mean(got == 0) - 0.5) < 4 * np.sqrt(0.25 / behaviour.size)

@@ -121,10 +121,11 @@ def test_driver_adapted_means_come_from_held_annotated_frames_only():
     np.testing.assert_array_equal(after, behaviour[held])
 
 
-def test_session_stage_bounds_the_decoder_on_the_epochs_it_did_not_adapt_on():
-    """The first adapt_share of the annotated epochs adapt the decoder; its errors are counted
-    on the rest of them only, with the adapted decoder; adapt_share 0 decodes with the learned
-    Gaussians and counts every annotated epoch; a share outside [0, 1) is refused by name."""
+def test_session_stage_bounds_the_decoder_on_the_calibration_epochs_it_did_not_adapt_on():
+    """The first adapt_epochs of the calibration adapt the decoder; its confusions are bounded
+    on the rest of the calibration only, per stratum (held / switch), with the adapted
+    decoder, which then decodes the log epoch by epoch; adapt_epochs 0 keeps the learned
+    Gaussians; adapt_epochs past the calibration is refused by name."""
     from experiments import certificate_coverage
     from inference import certificate
     from inference.segmentation import decode_epochs
@@ -132,31 +133,92 @@ def test_session_stage_bounds_the_decoder_on_the_epochs_it_did_not_adapt_on():
 
     config = driving.TestbedConfig()
     standardiser, learned = certificate_coverage.fixed_model(jax.random.PRNGKey(0), config, 500)
-    nb, annotated = len(driving.BEHAVIOURS), 300
+    nb = len(driving.BEHAVIOURS)
     labels = np.arange(nb)
-    log = driving.interaction_log(jax.random.PRNGKey(4), config, annotated + 200)
-    frames, b = standardiser.transform(log.frames), log.behaviour
+    log = driving.interaction_log(jax.random.PRNGKey(4), config, 200)
+    cal = driving.calibration_session(jax.random.PRNGKey(5), log.offsets, 20, config,
+                                      lead_in=150)
+    assert np.all(np.bincount(cal.behaviour[150:] * 2 + cal.switch[150:],
+                              minlength=2 * nb) >= 20)
+    frames = standardiser.transform(cal.frames)
     budget = certificate.split_budget(0.05)
 
-    def stage(share):
-        return library.session_stage(log, standardiser, learned, labels, nb, annotated,
+    def stage(adapt):
+        return library.session_stage(log, cal, standardiser, learned, labels, nb,
                                       config.num_lanes, 2, len(driving.ACTIONS), budget,
-                                      adapt_share=share)
+                                      adapt_epochs=adapt)
 
-    adapted = library.driver_adapted_gaussians(frames[:150], log.mask[:150], b[:150], learned,
-                                                labels)
-    assert np.any(decode_epochs(frames, log.mask, adapted, rule=library.EPOCH_RULE)
-                  != decode_epochs(frames, log.mask, learned, rule=library.EPOCH_RULE))
-    for share, params, start in ((0.5, adapted, 150), (0.0, learned, 0)):
-        got = stage(share)
-        want = decode_epochs(frames, log.mask, params, rule=library.EPOCH_RULE)
-        np.testing.assert_array_equal(got["decoded"], want)
-        ok = want[start:annotated] >= 0
-        assert got["adapted_epochs"] == start
-        assert got["calibration_errors"] == np.sum(want[start:annotated][ok]
-                                                   != b[start:annotated][ok])
-    with pytest.raises(ValueError, match="adapt_share"):
-        stage(1.0)
+    adapted = library.driver_adapted_gaussians(frames[:150], cal.mask[:150],
+                                                cal.behaviour[:150], learned, labels)
+    log_frames = standardiser.transform(log.frames)
+    for adapt, params in ((150, adapted), (0, learned)):
+        got = stage(adapt)
+        np.testing.assert_array_equal(
+            got["decoded"], decode_epochs(log_frames, log.mask, params, rule=library.EPOCH_RULE))
+        want = decode_epochs(frames[adapt:], cal.mask[adapt:], params, rule=library.EPOCH_RULE)
+        ok = want >= 0
+        assert got["adapted_epochs"] == adapt
+        assert got["calibration_errors"] == np.sum(want[ok] != cal.behaviour[adapt:][ok])
+        assert got["bounds"].trials.sum() == ok.sum()
+        np.testing.assert_array_equal(
+            got["bounds"].trials[1], np.bincount(cal.behaviour[adapt:][ok & cal.switch[adapt:]],
+                                                 minlength=nb))
+    with pytest.raises(ValueError, match="adapt_epochs"):
+        stage(len(cal.behaviour))
+
+
+def test_observation_calibration_uses_each_epochs_last_frame_only_when_observed():
+    """One observation per calibration epoch: its last frame through the ML rule; an epoch whose
+    last frame is missing is left out (the last *observed* frame can be travel, A3)."""
+    from experiments import certificate_coverage
+    from inference.observation import ml_decode
+    from inference.pipeline.session import last_frame_observations
+    from models import driving
+
+    config = driving.TestbedConfig()
+    standardiser, params = certificate_coverage.fixed_model(jax.random.PRNGKey(0), config, 500)
+    cal = driving.calibration_session(jax.random.PRNGKey(8), np.zeros((6, 7)), 5, config)
+    frames = standardiser.transform(cal.frames)
+    mask = cal.mask.copy()
+    mask[3, -1] = False
+    true, observed = last_frame_observations(frames, mask, cal.behaviour, params, np.arange(6))
+    keep = mask[:, -1]
+    assert len(true) == keep.sum() and 3 not in np.flatnonzero(keep)
+    np.testing.assert_array_equal(true, cal.behaviour[keep])
+    np.testing.assert_array_equal(
+        observed, np.asarray(ml_decode(frames[keep, -1], params.mean, params.cov)))
+
+
+def test_epoch_end_rule_decodes_each_epoch_from_its_own_frames():
+    """rule "epoch_end": changing one epoch's frames changes no other epoch's decode."""
+    from experiments import certificate_coverage
+    from inference.segmentation import decode_epochs
+    from models import driving
+
+    config = driving.TestbedConfig()
+    standardiser, params = certificate_coverage.fixed_model(jax.random.PRNGKey(0), config, 500)
+    log = driving.interaction_log(jax.random.PRNGKey(6), config, 60)
+    frames = standardiser.transform(log.frames)
+    base = decode_epochs(frames, log.mask, params, rule="epoch_end")
+    other = frames.copy()
+    other[30] = other[31]
+    moved = decode_epochs(other, log.mask, params, rule="epoch_end")
+    keep = np.arange(len(base)) != 30
+    np.testing.assert_array_equal(base[keep], moved[keep])
+    mask = log.mask.copy()
+    mask[10] = False  # an epoch without frames is MISSING, its neighbours unchanged
+    hidden = decode_epochs(frames, mask, params, rule="epoch_end")
+    assert hidden[10] == -1 and np.array_equal(np.delete(hidden, 10), np.delete(base, 10))
+
+
+def test_calibration_epochs_needed_reaches_the_bound():
+    from inference.certificate import _cp_upper
+
+    n = library.calibration_epochs_needed(0.01, 0.03, 0.01, num_bounds=12)
+    assert _cp_upper(np.ceil(0.01 * n), n, 0.01 / 12) <= 0.03
+    assert _cp_upper(np.ceil(0.01 * (n - 1)), n - 1, 0.01 / 12) > 0.03
+    with pytest.raises(ValueError, match="error_rate"):
+        library.calibration_epochs_needed(0.05, 0.03, 0.01)
 
 
 @pytest.fixture(scope="module")
@@ -218,8 +280,12 @@ def test_pipeline_certificate_states_its_level_and_holds_when_its_sets_do(tiny_p
     assert sum(cert["budget"].values()) == pytest.approx(1 - report["delta"])
     assert cert["planner_gap"] >= 0
     assert 0 <= cert["decoder_error_upper"] <= 1
-    # Half the annotated epochs adapt the decoder (test_session_stage_bounds_... checks how).
-    assert cert["decoder_adapted_on_epochs"] == report["calibration_epochs"] // 2
+    # The calibration's lead-in adapts the decoder (test_session_stage_bounds_... checks how),
+    # and every stratum has its epochs.
+    assert cert["decoder_adapted_on_epochs"] == library.scale_settings("tiny")["adapt_epochs"]
+    per_stratum = library.scale_settings("tiny")["calibration_per_stratum"]
+    for stratum in ("held", "switch"):
+        assert min(report["calibration_epochs_per_stratum"][stratum]) >= 0.9 * per_stratum
     assert "certificate_premises_hold" not in report
     checks = report["truth_checks"]
     if checks["T_inside_set"] and checks["E_inside_set"]:

@@ -122,6 +122,10 @@ def test_geweke_reduced():
     check(geweke_zscores(prior_stats, chain_stats), 4.5)
 
 
+# Slow tier since issue 46's tests came (the default tier ran past CI's 15 minutes): the same
+# configuration, VAR(2) with missing frames, is in test_geweke_full at 20 times the draws, and
+# test_geweke_with_sequence_offsets[ar] keeps a VAR Geweke test in the default tier.
+@pytest.mark.slow
 def test_geweke_reduced_var2_masked():
     prior_stats, chain_stats = run_geweke(geweke_config("ar", ar_order=2), num_iter=3000,
                                           num_prior=3000, seed=2, masked=True)

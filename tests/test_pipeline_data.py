@@ -162,7 +162,10 @@ def test_calibration_recording_gives_the_sound_certificate(refit_free, tmp_path)
     assert cert["confidence"] == pytest.approx(report["delta"])
     assert cert["value_lower"] <= cert["value_upper"] <= cert["optimal_upper"] + 1e-9
     summary = cert["calibration"]
-    assert summary["frames"] == int(demos.mask.sum())
+    # One frame an epoch for E: each whole epoch's last frame, when observed.
+    F = report["epoch_frames"]
+    last = demos.mask[0, : 3000 // F * F].reshape(-1, F)[:, -1]
+    assert summary["frames"] == int(last.sum())
     assert summary["epochs"] + summary["epochs_without_label"] == 3000 // report["epoch_frames"]
     assert 0 <= cert["decoder_error_upper"] <= 1
     assert "certificate" not in {entry["stage"] for entry in report["skipped"]}

@@ -14,11 +14,12 @@ naive certificates), `recordings` (`learn_pomdp`) and `testbed` (measurement onl
 testbed's simulated calibration and the comparisons against its truth).
 """
 
-from inference.pipeline.certify import certify_stage, naive_certificate, pac_stage
+from inference.pipeline.certify import certify_stage, naive_certificate, pac_stage, product_E_set
 from inference.pipeline.decoders import (
     driver_adapted_gaussians,
     label_confusion,
     learned_gaussians,
+    ml_confusion,
     new_driver_gaussians,
     observation_stage,
     state_gaussians,
@@ -33,7 +34,13 @@ from inference.pipeline.recordings import (
     parse_rewards,
     testbed_rewards,
 )
-from inference.pipeline.session import DATA_COLUMNS, data_calibration, epochs_of, session_stage
+from inference.pipeline.session import (
+    DATA_COLUMNS,
+    calibration_epochs_needed,
+    data_calibration,
+    epochs_of,
+    session_stage,
+)
 from inference.pipeline.settings import (
     CERTIFICATE_ASSUMPTIONS,
     DELTA,
@@ -72,6 +79,7 @@ __all__ = [
     "LearnedPOMDP",
     "MissingRewardsError",
     "bp_config_of",
+    "calibration_epochs_needed",
     "certify_stage",
     "check_block_frames",
     "check_scale",
@@ -83,6 +91,7 @@ __all__ = [
     "label_confusion",
     "learn_pomdp",
     "learned_gaussians",
+    "ml_confusion",
     "left_out_states",
     "load_labels",
     "load_rewards",
@@ -90,6 +99,7 @@ __all__ = [
     "new_driver_gaussians",
     "observation_stage",
     "pac_stage",
+    "product_E_set",
     "parse_labels",
     "parse_rewards",
     "report_stage",

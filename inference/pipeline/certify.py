@@ -27,15 +27,22 @@ def pac_stage(counts, horizon: int, reward_max: float):
     return estimate, certified, problem1, box, T_hat
 
 
+def product_E_set(E_set_D, num_lanes: int, num_env: int):
+    """The observation set on the product states (lane and front vehicle observed exactly)."""
+    from inference import certificate
+    from models.pomdp import product_observation
+
+    return certificate.ObservationConfidenceSet(
+        product_observation(E_set_D.lower, num_lanes, num_env),
+        product_observation(E_set_D.upper, num_lanes, num_env), E_set_D.counts, E_set_D.delta)
+
+
 def certify_stage(graph, T_set, E_set_D, R, b0, horizon: int, num_lanes: int, num_env: int,
                   budget: dict, planner_gap: float, T_hat) -> dict:
     """The sound certificate (`inference.certificate.certify`) as a report dict."""
     from inference import certificate
-    from models.pomdp import product_observation
 
-    E_set = certificate.ObservationConfidenceSet(
-        product_observation(E_set_D.lower, num_lanes, num_env),
-        product_observation(E_set_D.upper, num_lanes, num_env), E_set_D.counts, E_set_D.delta)
+    E_set = product_E_set(E_set_D, num_lanes, num_env)
     cert = certificate.certify(graph, T_set, E_set, R, b0, horizon, budget=budget,
                                planner_gap=max(0.0, float(planner_gap)), T_hat=T_hat)
     return {**cert._asdict(), "transition_set": T_set.method,

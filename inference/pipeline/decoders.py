@@ -107,13 +107,19 @@ def observation_stage(key, fit, bp_config, y, mask, segmentation, persistent, mc
     y, mask, segmentation are frames (`fit_states`' outputs); block_frames: the fit's blocks.
     Returns (the states' Gaussians, E `[K, K]`, its lower and upper bounds), float64.
     """
-    from inference.observation import observation_matrix
-
     params = learned_gaussians(fit, bp_config, y, mask, segmentation, persistent,
                                block_frames=block_frames)
+    return params, *ml_confusion(key, params, mc_samples)
+
+
+def ml_confusion(key, params, mc_samples: int):
+    """The ML rule's confusion matrix among `params`' Gaussians by Monte Carlo (the paper's
+    observation function), with simultaneous intervals: (E, lower, upper) `[K, K]` float64."""
+    from inference.observation import observation_matrix
+
     obs = observation_matrix(key, params.mean, params.cov, mc_samples, simultaneous="matrix")
-    return params, *(np.asarray(a, np.float64) for a in (obs.probs, obs.simultaneous_lower,
-                                                          obs.simultaneous_upper))
+    return tuple(np.asarray(a, np.float64) for a in (obs.probs, obs.simultaneous_lower,
+                                                     obs.simultaneous_upper))
 
 
 def label_confusion(E, labels, weights, num_labels: int) -> np.ndarray:

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from inference.pipeline.certify import certify_stage, naive_certificate, pac_stage
+from inference.pipeline.certify import certify_stage, naive_certificate, pac_stage, product_E_set
 from inference.pipeline.decoders import label_confusion, observation_stage, to_labels
 from inference.pipeline.session import DATA_COLUMNS, data_calibration, epochs_of
 from inference.pipeline.settings import DELTA, EPOCH_RULE, PLAN_SEARCH, report_stage, scale_settings
@@ -261,10 +261,11 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     if calibration is not None:
         calibration = data_calibration(calibration, standardiser, params, labels, nb, F,
                                        s["ar_order"] + 1, budget["observations"])
-        p_bar, p_label = certificate.decoder_error_bound(*calibration["epochs"], nb,
-                                                         budget["decoder"])
+        bounds = certificate.confusion_bounds(*calibration["epochs"], nb, budget["decoder"],
+                                              stratum=calibration["strata"], num_strata=2)
+        p_bar, p_label = float(bounds.error_upper.max()), bounds.error_upper
         counts, T_set, contamination = certificate.log_transition_confidence_set(
-            states, action, decodable, nb, nl * ne, na, p_label,
+            states, action, decodable, nb, nl * ne, na, bounds,
             delta_transitions=budget["transitions"],
             delta_contamination=budget["contamination"])
     else:
@@ -292,6 +293,10 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     plan = planning.optimal_policy(learned, H, "point_based", key=keys["plan"],
                                    num_beliefs=s["num_beliefs"], **PLAN_SEARCH)
     graph = robust.policy_graph_from_alpha_policy(plan.policy)
+    if calibration is not None:  # the deployed policy: unreached branches completed
+        E_set_P = product_E_set(calibration["E_set"], nl, ne)
+        graph = robust.complete_branches(graph, T_set.lower, T_set.upper, E_set_P.lower,
+                                         E_set_P.upper, R_l, b0_l, model=(learned.T, learned.E))
     naive = naive_certificate(graph, box, E_L_lo, E_L_hi, R_l, b0_l, H, nl, ne)
     skipped = [dict(entry) for entry in SKIPPED_TRUTH_STAGES]
     if calibration is None:
@@ -303,8 +308,10 @@ def learn_pomdp(recordings, rewards=None, *, scale: str = "default", seed: int =
     else:
         sound = certify_stage(graph, T_set, calibration["E_set"], R_l, b0_l, H, nl, ne,
                               budget, plan.upper - plan.value, T_hat)
+        # No structure is declared for a user's data: joint counts, A5 does not apply.
+        sound["assumptions"] = [a for a in sound["assumptions"] if not a.startswith("A5")]
         sound.update(decoder_error_upper=p_bar, decoder_error_upper_per_behaviour=p_label,
-                     contamination_max=int(contamination.max(initial=0)),
+                     contamination_max=int(contamination.count.max(initial=0)),
                      calibration=calibration["summary"])
     report_stage(f"planned: value {plan.value:.3f} (upper {plan.upper:.3f}); certificate", t0)
 

@@ -29,48 +29,55 @@ STAGES = (
 )
 
 SCALE_SETTINGS = {
-    # emission family (VAR order, used only by "ar"), frames per block averaged before the fit,
-    # the concentration of the drivers' offsets (BPHMMConfig.sequence_effects), sequences x
-    # frames, truncation, sweeps, chains (over-dispersed starts), MC draws per state, logged
-    # epochs, horizon, labelled calibration frames per behaviour (held poses) and annotated
-    # epochs. Gaussian emissions on 12-frame block averages (10 Hz, as the published BP-AR-HMM
-    # motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al. 2012), with sequence
-    # offsets of the means (recordings of different people) whose concentration is chosen from
-    # the data (select_sequence_effects: leave-one-demonstrator-out held-out log predictive
-    # over `sequence_effects_candidates`, None = no offsets, each fold `select_sweeps` warmup
-    # and kept sweeps of one chain), and two re-splits a sweep (chosen by the chains' collapsed
-    # log posteriors); the measurements behind each choice are in docs/scale_settings.md.
+    # emission family (VAR order, used only by "ar"), frames per block averaged before the fit, the
+    # concentration of the drivers' offsets (BPHMMConfig.sequence_effects), sequences x frames,
+    # truncation, sweeps, chains (over-dispersed starts), MC draws per state, logged epochs,
+    # horizon, and a scripted calibration
+    # session of the log's driver: `adapt_epochs` that adapt the decoder, then at least
+    # `calibration_per_stratum` annotated epochs of each behaviour held and entered by a switch
+    # (`models.driving.calibration_session`). Gaussian emissions on 12-frame block averages (10 Hz,
+    # as the published BP-AR-HMM motion-capture experiments, Fox et al. 2009 / 2014, Hughes et al.
+    # 2012), with sequence offsets of the means (recordings of different people) whose concentration
+    # is chosen from the data (select_sequence_effects: leave-one-demonstrator-out held-out log
+    # predictive over `sequence_effects_candidates`, None = no offsets, each fold `select_sweeps`
+    # warmup and kept sweeps of one chain), and two re-splits a sweep (chosen by the chains'
+    # collapsed log posteriors); the measurements behind each choice are in docs/scale_settings.md.
     "tiny": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
                  sequence_effects_candidates=(None, 0.2), select_sweeps=(10, 10),
                  num_sequences=2,
                  num_frames=6000, num_features=10, num_warmup=20, num_samples=15,
                  num_chains=2, mc_samples=20_000, truth_samples=20_000, num_epochs=3000,
-                 horizon=3, num_beliefs=32, calibration_frames=2000, calibration_epochs=500),
+                 horizon=3, num_beliefs=32, adapt_epochs=250,
+                 calibration_per_stratum=100),
     "default": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
                     sequence_effects_candidates=(None, 0.05, 0.2, 1.0), select_sweeps=(150, 150),
                     num_sequences=4, num_resplits=2,
                     num_frames=14000, num_features=30, num_warmup=300, num_samples=300,
                     num_chains=4, mc_samples=10**6, truth_samples=200_000, num_epochs=40_000,
-                    horizon=8, num_beliefs=128, calibration_frames=5000,
-                    calibration_epochs=2000),
+                    horizon=8, num_beliefs=128,
+                    adapt_epochs=1000, calibration_per_stratum=500),
     "paper": dict(emission="gaussian", ar_order=1, block_frames=12, sequence_effects="select",
                   sequence_effects_candidates=(None, 0.05, 0.2, 1.0), select_sweeps=(300, 300),
                   num_sequences=4, num_resplits=2,
                   num_frames=14000, num_features=30, num_warmup=2000, num_samples=2000,
                   num_chains=4, mc_samples=10**6, truth_samples=10**6, num_epochs=200_000,
-                  horizon=20, num_beliefs=256, calibration_frames=20000,
-                  calibration_epochs=10000),
+                  horizon=20, num_beliefs=256,
+                  adapt_epochs=5000, calibration_per_stratum=2000),
 }
 
 
 DELTA = 0.95  # confidence level (the paper's convention)
 
 
-# Epochs are decoded by the pose held at their end (decode_epochs rule "end"): with 0.4 s of
-# travel in a 0.5 s epoch, summing a switch epoch's frames decodes the previous pose (measured
-# on the testbed with the oracle decoder: 6.7-9.4% of epochs wrong, 36-41% at switches; "end":
-# 0.4-3.5%).
-EPOCH_RULE = "end"
+# Epochs are decoded by the pose held at their end: with 0.4 s of travel in a 0.5 s epoch,
+# summing a switch epoch's frames decodes the previous pose (measured on the testbed with the
+# oracle decoder: 6.7-9.4% of epochs wrong, 36-41% at switches; "end": 0.4-3.5%). Each epoch
+# is decoded from its own frames ("epoch_end"), so that the counting decoder's errors do not
+# come in runs (a path through the whole session carries one error to the next epochs);
+# measured on a 20,000-epoch testbed session with the adapted decoder: 0.69% of epochs wrong
+# (0.38% held, 2.1% at switches), lag-1 autocorrelation of the errors 0.067 ("end": 0.58%,
+# 0.038; it is not the path that makes them correlate but the driver's wobble).
+EPOCH_RULE = "epoch_end"
 
 
 # The bound-guided belief search, capped: with the realistic profile's observation noise the
@@ -81,12 +88,15 @@ PLAN_SEARCH = {"max_beliefs": 512, "search_rounds": 8}
 
 CERTIFICATE_ASSUMPTIONS = (
     "A1: the true states form a controlled Markov chain; actions depend on the past only",
-    "A2: given the states, decoding errors at different epochs are independent, at most as "
-    "likely as in calibration; missing frames do not depend on the states; the decoder is "
-    "fixed (adapted to the driver) by annotated epochs before those that bound its errors",
-    "A3: the robot's observation depends only on the state entered, with the calibration "
-    "frames' law",
+    "A2: given the states, each epoch is decoded from its own frames and errs independently of "
+    "the other epochs, with per-pair confusion rates at most the calibration's bounds in its "
+    "stratum (held or entered by a switch); missing frames do not depend on the states; the "
+    "decoder is fixed (adapted to the driver) before the calibration epochs that bound it",
+    "A3: the robot's observation (the ML rule on an epoch's last frame) depends only on the "
+    "state entered, with the law of the session driver's calibration epochs",
     "A4: the labels (learned state -> behaviour) are fixed before the log",
+    "A5 (declared structure): the lane and front-vehicle dynamics are the designer's, and the "
+    "driver's next behaviour does not depend on the lane (human factor pooled over lanes)",
 )
 
 

@@ -13,8 +13,10 @@ from inference.pipeline.decoders import to_labels
 RUN_KEYS = ("demo", "fit", "obs", "truth", "log", "plan", "plan_true", "calib")
 
 
-def measured_confusion(key, params, standardiser, num_behaviours, num_samples, config):
-    """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo)."""
+def measured_confusion(key, params, standardiser, num_behaviours, num_samples, config, *,
+                       offsets=None):
+    """C[b, j] = P(learned decoder says j | true behaviour b), from true frames (Monte Carlo):
+    a new driver's (the population law), or with `offsets` that driver's."""
     import jax
 
     from inference.observation import MISSING, ml_decode
@@ -23,7 +25,7 @@ def measured_confusion(key, params, standardiser, num_behaviours, num_samples, c
     K = params.mean.shape[0]
     C = np.zeros((num_behaviours, K))
     for b, kb in enumerate(jax.random.split(key, num_behaviours)):
-        y = standardiser.transform(sample_frames(kb, b, num_samples, config))
+        y = standardiser.transform(sample_frames(kb, b, num_samples, config, offsets=offsets))
         decoded = np.asarray(ml_decode(y, params.mean, params.cov))
         if np.any(decoded == MISSING):  # settled frames have no dropouts; never count them
             raise ValueError(f"behaviour {b}: {int(np.sum(decoded == MISSING))} frames are "
