@@ -872,15 +872,16 @@ def calibration_script(rng: np.random.Generator, per_stratum: int, *, lead_in: i
     if per_stratum < 1 or lead_in < 0:
         raise ValueError(f"per_stratum must be >= 1 and lead_in >= 0, got {per_stratum}, "
                          f"{lead_in}")
-    counts = np.zeros((num_behaviours, 2), np.int64)
-    out = [int(rng.integers(num_behaviours))]
+    counts = np.zeros((num_behaviours, 2), np.int64)  # [behaviour, switch] after the lead-in
+    out = [int(rng.integers(num_behaviours))]  # a start, not returned
     while len(out) <= lead_in or counts.min() < per_stratum:
         prev = out[-1]
         nxt = prev if rng.random() < 0.5 else int(
             (prev + rng.integers(1, num_behaviours)) % num_behaviours)
         out.append(nxt)
-        if len(out) > lead_in + 1:
-            counts[nxt, int(nxt != prev)] += 1
+        index = len(out) - 2  # in the returned script
+        if index >= lead_in:  # the script's first epoch is held (no travel before it)
+            counts[nxt, int(nxt != prev and index > 0)] += 1
     return np.asarray(out[1:], np.int32)
 
 

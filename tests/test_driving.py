@@ -512,3 +512,14 @@ def test_fig_trajectories_tiny(tmp_path):
     start, stop = traj["frame_range"]
     assert sum(traj["window_behaviour_frames"].values()) == stop - start
     assert out["testbed"]["num_states"] == 60 and out["testbed"]["r_max"] <= 1.0
+
+
+def test_calibration_script_fills_every_stratum_after_its_lead_in():
+    from models.driving import calibration_script
+
+    for lead_in in (0, 7):
+        b = calibration_script(np.random.default_rng(lead_in), 12, lead_in=lead_in)
+        switch = np.r_[False, b[1:] != b[:-1]]
+        counts = np.zeros((6, 2), int)
+        np.add.at(counts, (b[lead_in:], switch[lead_in:].astype(int)), 1)
+        assert counts.min() >= 12 and len(b) > lead_in

@@ -28,10 +28,10 @@ def session_stage(log, calibration, standardiser, params, labels, num_behaviours
 
     The observation set is this driver's too: the robot observes the epoch's last frame through
     the paper's ML rule with the Gaussians adapted to the driver (the new-driver Gaussians can
-    misread a whole behaviour of one driver), and each calibration epoch
-    after the lead-in whose last frame is observed gives one (travel between poses ends inside
-    an epoch, so it is a settled pose, held or switched to), with the budget's
-    "observations" share (`inference.certificate.observation_confidence_set`).
+    misread a whole behaviour of one driver), and each calibration epoch after the lead-in
+    whose last frame is observed gives one (travel between poses ends inside an epoch, so it
+    is a settled pose, held or switched to), with the budget's "observations" share
+    (`inference.certificate.observation_confidence_set`).
 
     decode: None (decode the log's frames), or a function of the adapted decoder's Gaussians
     returning the log's decoded behaviours (e.g. drawn from a measured confusion, for logs too
