@@ -191,6 +191,17 @@ def _labels(name, values, upper, upper_name):
     return values.ravel()
 
 
+def _paired(true_label, decoded, num_labels: int, num_decoded: int):
+    """Both label arrays checked (integers in range) and of one length."""
+    true_label = _labels("true_label", true_label, num_labels, "num_labels")
+    decoded = _labels("decoded", decoded, num_decoded,
+                      "num_observations" if num_decoded != num_labels else "num_labels")
+    if true_label.shape != decoded.shape:
+        raise ValueError(f"true_label and decoded must have the same length, got "
+                         f"{true_label.size} and {decoded.size}")
+    return true_label, decoded
+
+
 def observation_confidence_set(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike, " M"],
                                num_labels: int, num_observations: int,
                                delta: float) -> ObservationConfidenceSet:
@@ -203,11 +214,7 @@ def observation_confidence_set(true_label: Int[ArrayLike, " M"], decoded: Int[Ar
     num_labels = check_int("num_labels", num_labels, 1)
     num_observations = check_int("num_observations", num_observations, 1)
     delta = float(check_probability("delta", delta))
-    true_label = _labels("true_label", true_label, num_labels, "num_labels")
-    decoded = _labels("decoded", decoded, num_observations, "num_observations")
-    if true_label.shape != decoded.shape:
-        raise ValueError(f"true_label and decoded must have the same length, got "
-                         f"{true_label.size} and {decoded.size}")
+    true_label, decoded = _paired(true_label, decoded, num_labels, num_observations)
     counts = np.zeros((num_labels, num_observations), np.int64)
     np.add.at(counts, (true_label, decoded), 1)
     n = counts.sum(axis=1, keepdims=True)
@@ -226,8 +233,6 @@ def decoder_error_bound(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike
     Returns (p_bar, per-label upper bounds): a one-sided Clopper-Pearson bound at `delta /
     num_labels` per label from labelled calibration epochs; a label without epochs gives 1.
     """
-    from scipy import stats
-
     num_labels = check_int("num_labels", num_labels, 1)
     delta = float(check_probability("delta", delta))
     true_label = _labels("true_label", true_label, num_labels, "num_labels")
@@ -238,11 +243,7 @@ def decoder_error_bound(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike
     trials = np.bincount(true_label, minlength=num_labels).astype(np.float64)
     errors = np.bincount(true_label, weights=decoded != true_label,
                          minlength=num_labels).astype(np.float64)
-    tail = delta / num_labels
-    with np.errstate(invalid="ignore", divide="ignore"):
-        upper = np.where(errors < trials, stats.beta.ppf(1.0 - tail, errors + 1,
-                                                         trials - errors), 1.0)
-    upper = np.where(trials > 0, np.nan_to_num(upper, nan=1.0), 1.0)
+    upper = _cp_upper(errors, trials, delta / num_labels)
     return float(upper.max()), upper
 
 
@@ -287,11 +288,7 @@ def confusion_bounds(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike, "
     """
     num_labels = check_int("num_labels", num_labels, 1)
     delta = float(check_probability("delta", delta))
-    true_label = _labels("true_label", true_label, num_labels, "num_labels")
-    decoded = _labels("decoded", decoded, num_labels, "num_labels")
-    if decoded.shape != true_label.shape:
-        raise ValueError(f"true_label and decoded must have the same length, got "
-                         f"{true_label.size} and {decoded.size}")
+    true_label, decoded = _paired(true_label, decoded, num_labels, num_labels)
     if stratum is None:
         stratum, num_strata = np.zeros(true_label.size, np.int64), 1
     else:
@@ -315,12 +312,8 @@ def confusion_bounds(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike, "
 def _weighted_error_bound(size: int, base: float, spread: float, tail: float) -> int:
     """Largest u in 0..size with u <= f(u), f(u) the tail-quantile bound of Bin(size, pi(u)),
     pi(u) = min(1, (base + u spread) / size), raised to ceil(size pi + 1) (Hoeffding 1956)."""
-    from scipy import stats
-
     def f(u):
-        pi = np.minimum(1.0, (base + u * spread) / size)
-        q = np.nan_to_num(stats.binom.ppf(1.0 - tail, size, pi), nan=float(size))
-        return np.minimum(np.maximum(q, np.ceil(size * pi + 1.0)), size)
+        return _hoeffding_quantile(size, np.minimum(size, base + u * spread), tail)
 
     top = int(f(size))  # every u <= f(u) satisfies u <= f(size), f being nondecreasing
     u = np.arange(top + 1)
