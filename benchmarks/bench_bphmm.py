@@ -72,6 +72,7 @@ import numpy as np
 
 from benchmarks import common
 from benchmarks.bphmm_data import generate
+from inference import compile_cache as compiled
 from inference import hmm
 from inference.gibbs import BPHMMGibbs, fit_bphmm
 from inference.segmentation import normalised_hamming
@@ -116,10 +117,12 @@ def compiled_kernel(config, y, mask, key):
     sweep)."""
     kernel = BPHMMGibbs(config)
     t0 = time.perf_counter()
-    init = jax.jit(lambda key, y, m: kernel.init(key, 0, None, (y, m), {}))
+    init = jax.jit(lambda key, y, m: kernel.init(key, 0, None, (y, m), {}),
+                   compiler_options=compiled.compiler_options(y.shape[0] * y.shape[1]))
     state = jax.block_until_ready(init(key, y, mask))
     t_init = time.perf_counter() - t0
-    sweep = jax.jit(lambda s, y, m: kernel.sample(s, (y, m), {}))
+    sweep = jax.jit(lambda s, y, m: kernel.sample(s, (y, m), {}),
+                    compiler_options=compiled.compiler_options(y.shape[0] * y.shape[1]))
     t0 = time.perf_counter()
     sweep = sweep.lower(state, y, mask).compile()
     t_compile = time.perf_counter() - t0

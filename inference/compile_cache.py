@@ -18,11 +18,45 @@ point it at a folder others can write (jax's documentation says why).
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from pathlib import Path
 
 import jax
+
+# The sampler's programs (the jits of inference.gibbs) compile with XLA:CPU's loop emitters
+# instead of its newer fusion emitters when the data are small, where compiling dominates a
+# fit. Measured against the previous main in one session (docs/usage.md): on the 1 x 2000 x 3
+# fit of benchmarks/bench_compile.py the cold fit 78 s instead of 87 s and half the peak
+# memory (818 against 1652 MB), the sweep as fast; at 4 x 14000 x 9 the sweep 4% (Gaussian)
+# and 15% (VAR(1)) slower, so larger data keep the default emitters. An option this jaxlib
+# does not know raises at compile time.
+SMALL_DATA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+SMALL_DATA_FRAMES = 16384  # N x T at most
+
+
+def compiler_options(num_frames: int) -> dict:
+    """XLA compiler options of the sampler's programs for data of `num_frames` (N x T)."""
+    return dict(SMALL_DATA_OPTIONS) if num_frames <= SMALL_DATA_FRAMES else {}
+
+
+def jit(fun, frames_of, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the data's
+    frames (``frames_of(*args)``) when called at the top level. Called inside another trace (a
+    user's jit, vmap or shard_map), where jax refuses compiler options on a nested jit, it is
+    the plain jit, and the outer program's options apply."""
+    nested = jax.jit(fun, **jit_kwargs)
+    small = jax.jit(fun, compiler_options=SMALL_DATA_OPTIONS, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args):
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
+            return nested(*args)
+        return (small if compiler_options(frames_of(*args)) else nested)(*args)
+
+    return call
+
 
 ENV = "POMDP_HRC_CACHE_DIR"
 _OFF = ("", "0", "off", "false", "no")

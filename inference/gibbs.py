@@ -31,6 +31,7 @@ from numpyro.infer import MCMC
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
+from inference import compile_cache as compiled
 from inference import distributed as dist
 from inference import sweep as sw
 from inference.compile_cache import cache_writes_fail, use_compilation_cache
@@ -245,8 +246,10 @@ class BPHMMGibbs(MCMCKernel):
         num_feat = cfg.num_features
         (key_proto, key_num, key_seq, key_start, key_theta, key_z,
          rng_key) = jax.random.split(rng_key, 7)
-        proto = handlers.trace(handlers.seed(self.model, key_proto)).get_trace(
-            data.y, data.mask, config=cfg)
+        model = handlers.seed(self.model, key_proto)
+        if init_params is None:  # every site but omega is set below: no prior draw to compile
+            model = handlers.substitute(model, substitute_fn=_placeholder_but_omega)
+        proto = handlers.trace(model).get_trace(data.y, data.mask, config=cfg)
         latent_sites = tuple(name for name, site in proto.items()
                              if site["type"] == "sample" and not site["is_observed"])
         values = {name: proto[name]["value"] for name in latent_sites}
@@ -331,7 +334,26 @@ class BPHMMGibbs(MCMCKernel):
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
 
 
-_jitted_init = jax.jit(BPHMMGibbs._init_state, static_argnums=0)
+def _frames(y) -> int:
+    """N x T of the observations y [N, T, ...] (their compiler options depend on it)."""
+    return int(np.prod(np.shape(y)[:2]))
+
+
+def _placeholder_but_omega(site):
+    """Zeros of a site's shape and dtype for the data-driven start's sites that it sets
+    itself; None (a prior draw, as before) for omega, which it keeps, and for ibp_mass, which
+    omega's prior reads. Each prior draw of a Gamma, Beta, Dirichlet or inverse Wishart site
+    compiles its own rejection sampler (about 2 s each); the seed handler splits its key for
+    every site either way, so omega is the same draw as with every site drawn."""
+    if site["name"] in ("feature_weights", "ibp_mass"):
+        return None
+    shape = jax.eval_shape(lambda: site["fn"].sample(jax.random.PRNGKey(0),
+                                                     site["kwargs"].get("sample_shape", ())))
+    return jnp.zeros(shape.shape, shape.dtype)
+
+
+_jitted_init = compiled.jit(BPHMMGibbs._init_state,
+                            lambda kernel, key, data, params: _frames(data.y), static_argnums=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -395,7 +417,8 @@ def _over_chains(devices, per_chain):
                          check_vma=False)
 
 
-@partial(jax.jit, static_argnums=(0, 1))
+@partial(compiled.jit, frames_of=lambda devices, kernel, keys, params, args: _frames(args[0]),
+         static_argnums=(0, 1))
 def _sharded_init(devices, kernel, rng_keys, init_params, args):
     def init(value, args):
         rng_key, params = value
@@ -404,7 +427,8 @@ def _sharded_init(devices, kernel, rng_keys, init_params, args):
     return _over_chains(devices, init)((rng_keys, init_params), args)
 
 
-@partial(jax.jit, static_argnums=(0, 1, 2, 3))
+@partial(compiled.jit, frames_of=lambda devices, kernel, n, fields, states, args: _frames(args[0]),
+         static_argnums=(0, 1, 2, 3))
 def _sharded_sweeps(devices, kernel, num_sweeps, fields, states, args):
     def run(state, args):
         last, values = _sweeps(kernel, state, args, num_sweeps, fields)
@@ -639,7 +663,8 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         jax.config.update("jax_enable_compilation_cache", cache_was_on)
 
 
-@partial(jax.jit, static_argnums=(0, 3, 4))
+@partial(compiled.jit, frames_of=lambda kernel, state, args, n, fields: _frames(args[0]),
+         static_argnums=(0, 3, 4))
 def _sweeps(kernel, state, args, num_sweeps, fields):
     """`num_sweeps` sweeps of `kernel` from `state`, collecting `fields` of each new state:
     numpyro's collection loop, jitted once for every run of the same kernel (numpyro jits a new

@@ -99,3 +99,41 @@ def test_library_cache_folder_cold_read_only_and_off(tmp_path):
     assert f"cache {folder}" in out and sorted(os.listdir(folder)) == entries
     out = _fit_in_a_new_process({compile_cache.ENV: "off"})
     assert "cache None" in out
+
+
+def test_small_data_get_the_loop_emitters_and_larger_the_default():
+    assert compile_cache.compiler_options(compile_cache.SMALL_DATA_FRAMES) == \
+        compile_cache.SMALL_DATA_OPTIONS
+    assert compile_cache.compiler_options(compile_cache.SMALL_DATA_FRAMES + 1) == {}
+
+
+def test_jit_with_options_runs_at_top_level_and_inside_other_traces():
+    """jax refuses compiler options on a nested jit: inside jit and vmap the plain jit runs."""
+    double = compile_cache.jit(lambda x: 2.0 * x, frames_of=lambda x: x.shape[0])
+    x = np.arange(4.0, dtype=np.float32)
+    np.testing.assert_array_equal(double(x), 2.0 * x)
+    np.testing.assert_array_equal(jax.jit(double)(x), 2.0 * x)
+    np.testing.assert_array_equal(jax.vmap(double)(x[:, None])[:, 0], 2.0 * x)
+
+
+def test_data_driven_start_is_the_start_with_every_site_drawn(monkeypatch):
+    """The start's prototype leaves the sites it sets itself undrawn (no rejection sampler to
+    compile for them); the start is the same as when every prior site is drawn."""
+    from inference import gibbs
+
+    y = _data(120)
+    mask = np.ones(y.shape[:2], bool)
+    for config in (CONFIG, BPHMMConfig(num_features=6, sequence_effects=0.2)):
+        kernel = gibbs.BPHMMGibbs(config)
+        data = kernel._data((y, mask), {})
+
+        def start(kernel=kernel, data=data):  # jitted anew: traced with the current placeholder
+            return jax.jit(lambda key: kernel._init_state(key, data, None))(jax.random.PRNGKey(3))
+
+        placeholders = start()
+        monkeypatch.setattr(gibbs, "_placeholder_but_omega", lambda site: None)
+        drawn = start()
+        monkeypatch.undo()
+        for name, value in drawn.z.items():
+            np.testing.assert_array_equal(placeholders.z[name], value, err_msg=name)
+        assert float(placeholders.log_joint) == float(drawn.log_joint)

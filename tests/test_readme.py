@@ -38,7 +38,12 @@ def test_readme_is_short_and_has_its_blocks():
         assert name in block, name
 
 
-@pytest.mark.parametrize("index", range(len(PYTHON_BLOCKS)))
+# The learn_pomdp block takes about 3 minutes of a worker (the pipeline at scale "tiny", which
+# the default tier also runs in tests/test_experiments.py and tests/test_pipeline_data.py):
+# it runs in the slow tier, the fit_bphmm block in both.
+@pytest.mark.parametrize("index", [pytest.param(i, marks=pytest.mark.slow)
+                                   if name == "learn_pomdp" else i
+                                   for i, name in enumerate(CHECKS)])
 def test_python_block_runs(index, tmp_path):
     name = list(CHECKS)[index]
     script = tmp_path / "readme_block.py"
