@@ -44,16 +44,21 @@ def compiler_options(num_frames: int) -> dict:
 def jit(fun, frames_of, **jit_kwargs):
     """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the data's
     frames (``frames_of(*args)``) when called at the top level. Called inside another trace (a
-    user's jit, vmap or shard_map), where jax refuses compiler options on a nested jit, it is
-    the plain jit, and the outer program's options apply."""
+    user's jit, vmap or pmap, numpyro's "parallel" and "vectorized" chains, shard_map), where
+    jax refuses compiler options on a nested jit, it is the plain jit, and the outer program's
+    options apply (jax's defaults for numpyro's own pmap and vmap)."""
     nested = jax.jit(fun, **jit_kwargs)
-    small = jax.jit(fun, compiler_options=SMALL_DATA_OPTIONS, **jit_kwargs)
+    by_options = {(): nested}
 
     @functools.wraps(fun)
     def call(*args):
         if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
             return nested(*args)
-        return (small if compiler_options(frames_of(*args)) else nested)(*args)
+        options = compiler_options(frames_of(*args))
+        key = tuple(sorted(options.items()))
+        if key not in by_options:
+            by_options[key] = jax.jit(fun, compiler_options=options, **jit_kwargs)
+        return by_options[key](*args)
 
     return call
 

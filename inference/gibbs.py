@@ -345,7 +345,7 @@ def _placeholder_but_omega(site):
     omega's prior reads. Each prior draw of a Gamma, Beta, Dirichlet or inverse Wishart site
     compiles its own rejection sampler (about 2 s each); the seed handler splits its key for
     every site either way, so omega is the same draw as with every site drawn."""
-    if site["name"] in ("feature_weights", "ibp_mass"):
+    if site["is_observed"] or site["name"] in ("feature_weights", "ibp_mass"):
         return None
     shape = jax.eval_shape(lambda: site["fn"].sample(jax.random.PRNGKey(0),
                                                      site["kwargs"].get("sample_shape", ())))

@@ -68,7 +68,7 @@ SCRIPT = textwrap.dedent("""
     from inference.gibbs import fit_bphmm
     from models.bphmm import BPHMMConfig
     y = np.random.default_rng(0).normal(size=(1, 200, 2)).astype(np.float32)
-    fit = fit_bphmm(jax.random.PRNGKey(0), y, None, BPHMMConfig(num_features=4), 2, 2,
+    fit = fit_bphmm(jax.random.PRNGKey(0), y, None, BPHMMConfig(num_features=4, moves=()), 2, 2,
                     progress_bar=False)
     print("cache", jax.config.jax_compilation_cache_dir, "states", fit.samples["states"].shape)
 """)
@@ -123,7 +123,9 @@ def test_data_driven_start_is_the_start_with_every_site_drawn(monkeypatch):
 
     y = _data(120)
     mask = np.ones(y.shape[:2], bool)
-    for config in (CONFIG, BPHMMConfig(num_features=6, sequence_effects=0.2)):
+    for config in (CONFIG, BPHMMConfig(num_features=6, sequence_effects=0.2),
+                   BPHMMConfig(num_features=6, emission="ar", ar_bias=True, sequence_effects=0.2,
+                               resample_sequence_effects=True)):
         kernel = gibbs.BPHMMGibbs(config)
         data = kernel._data((y, mask), {})
 
