@@ -118,11 +118,11 @@ def compiled_kernel(config, y, mask, key):
     kernel = BPHMMGibbs(config)
     t0 = time.perf_counter()
     init = jax.jit(lambda key, y, m: kernel.init(key, 0, None, (y, m), {}),
-                   compiler_options=compiled.compiler_options(y.shape[0] * y.shape[1]))
+                   compiler_options=compiled.compiler_options(y))
     state = jax.block_until_ready(init(key, y, mask))
     t_init = time.perf_counter() - t0
     sweep = jax.jit(lambda s, y, m: kernel.sample(s, (y, m), {}),
-                    compiler_options=compiled.compiler_options(y.shape[0] * y.shape[1]))
+                    compiler_options=compiled.compiler_options(y))
     t0 = time.perf_counter()
     sweep = sweep.lower(state, y, mask).compile()
     t_compile = time.perf_counter() - t0

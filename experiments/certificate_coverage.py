@@ -270,7 +270,7 @@ def run(*, scale: str = "default", seed: int = 0, out_dir=FIGURES,
     if workers is None:
         workers = 1 if scale == "tiny" else max(1, os.cpu_count() or 1)
     config = driving.TestbedConfig()
-    k_model, k_truth, k_obs, k_opt, k_reps = jax.random.split(jax.random.PRNGKey(seed), 5)
+    k_model, k_truth, _, _, k_reps = jax.random.split(jax.random.PRNGKey(seed), 5)
     t0 = time.perf_counter()
     standardiser, params = fixed_model(k_model, config, s["model_frames"])
     nb = len(driving.BEHAVIOURS)

@@ -248,14 +248,9 @@ def decoder_error_bound(true_label: Int[ArrayLike, " M"], decoded: Int[ArrayLike
 
 
 def _cp_upper(errors, trials, tail):
-    """One-sided Clopper-Pearson upper bound at level `1 - tail` (1 where trials = 0)."""
-    from scipy import stats
-
-    errors, trials = np.asarray(errors, np.float64), np.asarray(trials, np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        upper = np.where(errors < trials,
-                         stats.beta.ppf(1.0 - tail, errors + 1, trials - errors), 1.0)
-    return np.where(trials > 0, np.nan_to_num(upper, nan=1.0), 1.0)
+    """One-sided Clopper-Pearson upper bound at level `1 - tail` (1 where trials = 0): the
+    upper end of the two-sided interval with `tail` in each tail."""
+    return clopper_pearson(errors, trials, 2.0 * tail)[1]
 
 
 class ConfusionBounds(NamedTuple):

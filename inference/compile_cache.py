@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 
 # The sampler's programs (the jits of inference.gibbs) compile with XLA:CPU's loop emitters
 # instead of its newer fusion emitters when the data are small, where compiling dominates a
@@ -36,14 +37,16 @@ SMALL_DATA_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 SMALL_DATA_FRAMES = 16384  # N x T at most
 
 
-def compiler_options(num_frames: int) -> dict:
-    """XLA compiler options of the sampler's programs for data of `num_frames` (N x T)."""
+def compiler_options(y) -> dict:
+    """XLA compiler options of the sampler's programs for observations y [N, T, ...] (an array
+    or anything with a shape): the small-data options up to SMALL_DATA_FRAMES frames N x T."""
+    num_frames = int(np.prod(np.shape(y)[:2]))
     return dict(SMALL_DATA_OPTIONS) if num_frames <= SMALL_DATA_FRAMES else {}
 
 
-def jit(fun, frames_of, **jit_kwargs):
-    """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the data's
-    frames (``frames_of(*args)``) when called at the top level. Called inside another trace (a
+def jit(fun, data_of, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with :func:`compiler_options` of the
+    observations ``data_of(*args)`` when called at the top level. Called inside another trace (a
     user's jit, vmap or pmap, numpyro's "parallel" and "vectorized" chains, shard_map), where
     jax refuses compiler options on a nested jit, it is the plain jit, and the outer program's
     options apply (jax's defaults for numpyro's own pmap and vmap)."""
@@ -54,7 +57,7 @@ def jit(fun, frames_of, **jit_kwargs):
     def call(*args):
         if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(args)):
             return nested(*args)
-        options = compiler_options(frames_of(*args))
+        options = compiler_options(data_of(*args))
         key = tuple(sorted(options.items()))
         if key not in by_options:
             by_options[key] = jax.jit(fun, compiler_options=options, **jit_kwargs)

@@ -334,11 +334,6 @@ class BPHMMGibbs(MCMCKernel):
         return self._finish(gs, info, state.z, data, rng_key, state.iteration + 1)
 
 
-def _frames(y) -> int:
-    """N x T of the observations y [N, T, ...] (their compiler options depend on it)."""
-    return int(np.prod(np.shape(y)[:2]))
-
-
 def _placeholder_but_omega(site):
     """Zeros of a site's shape and dtype for the data-driven start's sites that it sets
     itself; None (a prior draw, as before) for omega, which it keeps, and for ibp_mass, which
@@ -353,7 +348,7 @@ def _placeholder_but_omega(site):
 
 
 _jitted_init = compiled.jit(BPHMMGibbs._init_state,
-                            lambda kernel, key, data, params: _frames(data.y), static_argnums=0)
+                            lambda kernel, key, data, params: data.y, static_argnums=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -417,7 +412,7 @@ def _over_chains(devices, per_chain):
                          check_vma=False)
 
 
-@partial(compiled.jit, frames_of=lambda devices, kernel, keys, params, args: _frames(args[0]),
+@partial(compiled.jit, data_of=lambda devices, kernel, keys, params, args: args[0],
          static_argnums=(0, 1))
 def _sharded_init(devices, kernel, rng_keys, init_params, args):
     def init(value, args):
@@ -427,7 +422,7 @@ def _sharded_init(devices, kernel, rng_keys, init_params, args):
     return _over_chains(devices, init)((rng_keys, init_params), args)
 
 
-@partial(compiled.jit, frames_of=lambda devices, kernel, n, fields, states, args: _frames(args[0]),
+@partial(compiled.jit, data_of=lambda devices, kernel, n, fields, states, args: args[0],
          static_argnums=(0, 1, 2, 3))
 def _sharded_sweeps(devices, kernel, num_sweeps, fields, states, args):
     def run(state, args):
@@ -663,7 +658,7 @@ def fit_bphmm(key: PRNGKeyArray, y: Float[ArrayLike, "N T D"], mask: Bool[ArrayL
         jax.config.update("jax_enable_compilation_cache", cache_was_on)
 
 
-@partial(compiled.jit, frames_of=lambda kernel, state, args, n, fields: _frames(args[0]),
+@partial(compiled.jit, data_of=lambda kernel, state, args, n, fields: args[0],
          static_argnums=(0, 3, 4))
 def _sweeps(kernel, state, args, num_sweeps, fields):
     """`num_sweeps` sweeps of `kernel` from `state`, collecting `fields` of each new state:

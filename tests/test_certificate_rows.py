@@ -95,7 +95,7 @@ def test_row_slack_covers_every_rows_true_change():
               and np.all(np.abs(k - k_hat) <= slack.count[..., None]))
         misses += not ok
         # Row slack is the row's own: rows far from the group total.
-        assert slack.visit.min() < slack.group_errors.max()
+        assert np.any(slack.visit < slack.group_errors[:, None])
     level = delta + 0.01
     assert misses / reps <= level + 3 * math.sqrt(level * (1 - level) / reps)
 

@@ -102,14 +102,15 @@ def test_library_cache_folder_cold_read_only_and_off(tmp_path):
 
 
 def test_small_data_get_the_loop_emitters_and_larger_the_default():
-    assert compile_cache.compiler_options(compile_cache.SMALL_DATA_FRAMES) == \
+    frames = compile_cache.SMALL_DATA_FRAMES
+    assert compile_cache.compiler_options(np.zeros((2, frames // 2, 3))) == \
         compile_cache.SMALL_DATA_OPTIONS
-    assert compile_cache.compiler_options(compile_cache.SMALL_DATA_FRAMES + 1) == {}
+    assert compile_cache.compiler_options(np.zeros((1, frames + 1, 3))) == {}
 
 
 def test_jit_with_options_runs_at_top_level_and_inside_other_traces():
     """jax refuses compiler options on a nested jit: inside jit and vmap the plain jit runs."""
-    double = compile_cache.jit(lambda x: 2.0 * x, frames_of=lambda x: x.shape[0])
+    double = compile_cache.jit(lambda x: 2.0 * x, data_of=lambda x: x)
     x = np.arange(4.0, dtype=np.float32)
     np.testing.assert_array_equal(double(x), 2.0 * x)
     np.testing.assert_array_equal(jax.jit(double)(x), 2.0 * x)

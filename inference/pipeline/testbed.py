@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from inference.pipeline.decoders import to_labels
-
 # The random streams of one run, split from the seed in this order.
 RUN_KEYS = ("demo", "fit", "obs", "truth", "log", "plan", "plan_true", "calib")
 
@@ -46,30 +44,6 @@ def hungarian_labels(segmentation, persistent, num_ids: int, behaviour, mask,
     in_s_d = np.asarray(mask) & (index[segmentation] >= 0)
     return label_states(np.maximum(index[segmentation], 0), behaviour, in_s_d, len(persistent),
                         num_behaviours)
-
-
-def calibration_stage(key, params, standardiser, labels, frames_per_behaviour: int, config):
-    """Labelled calibration frames, decoded by the robot's ML rule and read through the labels.
-
-    The testbed records `frames_per_behaviour` settled frames of each behaviour (its stationary
-    law, `models.driving.sample_frames`), as a calibration session in which the driver is asked
-    to hold each pose would. Returns (true behaviour, decoded behaviour), int arrays.
-    """
-    import jax
-
-    from inference.observation import MISSING, ml_decode
-    from models.driving import BEHAVIOURS, sample_frames
-
-    nb = len(BEHAVIOURS)
-    true, decoded = [], []
-    for b, kb in enumerate(jax.random.split(key, nb)):
-        frames = standardiser.transform(sample_frames(kb, b, frames_per_behaviour, config))
-        d = np.asarray(ml_decode(frames, params.mean, params.cov))
-        if np.any(d == MISSING):
-            raise ValueError(f"calibration frames of behaviour {b} are not finite")
-        true.append(np.full(d.size, b, np.int32))
-        decoded.append(to_labels(d, labels))
-    return np.concatenate(true), np.concatenate(decoded)
 
 
 def truth_in_set(C, num_samples: int, lower, upper) -> bool:

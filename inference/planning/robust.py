@@ -234,7 +234,7 @@ def _reached(graph: PolicyGraph, T, E, b0):
     return keep_start, keep
 
 
-def _possible_states(T_hi, E_hi, b0, horizon: int):
+def _possible_states(T_hi, b0, horizon: int):
     """Boolean [H, S]: states possible at each stage under some model of the sets (support of
     b0, then one step of T_hi > 0 under any action), an over-approximation for every policy."""
     out = [np.asarray(b0) > 0]
@@ -316,7 +316,7 @@ def complete_branches(graph: PolicyGraph, T_lo, T_hi, E_lo, E_hi, R, b0, *,
                              f"got shapes {T_hat.shape}, {E_hat.shape}")
         keep_start, keep = _reached(graph, T_hat, E_hat, np.asarray(args[5]))
         T_hi_np, E_hi_np = np.asarray(args[1]), np.asarray(args[3])
-        possible = _possible_states(T_hi_np, E_hi_np, np.asarray(args[5]), graph.horizon)
+        possible = _possible_states(T_hi_np, np.asarray(args[5]), graph.horizon)
         seen = E_hi_np > 0  # [S, O]
         # Work on the padded graph (one compiled stage per padded size); padding rows are
         # kept as they are, never chosen, and cut off at the end.
